@@ -1,0 +1,271 @@
+"""Mantis DiT action head: an ε-prediction diffusion transformer over an action chunk.
+
+The head is conditioned in context: the [ACT] hidden states of the backbone become prefix tokens (each
+carrying the diffusion-timestep embedding) in front of the noisy action tokens, and plain pre-LN transformer
+blocks (no adaLN) mix them by self-attention. Training is ε-MSE on a DDPM cosine schedule with 100 steps;
+inference is 10-step DDIM with η = 0. The layout follows the official Mantis/CogACT DiT one-to-one, so a
+checkpoint converter only renames keys:
+
+    x_embedder.linear        -> action_embedder
+    t_embedder.mlp.0 / .2    -> timestep_embedder.linear_1 / .linear_2
+    z_embedder.linear        -> condition_embedder
+    z_embedder.uncondition   -> null_condition
+    positional_embedding     -> pos_embed
+    blocks.i.attn.qkv        -> blocks.i.self_attn.in_proj_weight / in_proj_bias
+    blocks.i.attn.proj       -> blocks.i.self_attn.out_proj
+    blocks.i.mlp.fc1 / .fc2  -> blocks.i.linear1 / .linear2
+    final_layer.linear       -> final_proj
+"""
+
+from functools import partial
+
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers.models.embeddings import TimestepEmbedding, Timesteps
+from torch import Tensor, nn
+
+_BETA_SCHEDULE = "squaredcos_cap_v2"
+_TIMESTEP_FREQ_DIM = 256
+_LN_EPS = 1e-6
+
+
+def _dit_block(hidden_size: int, num_heads: int, mlp_ratio: float) -> nn.TransformerEncoderLayer:
+    """Pre-LN self-attention + tanh-GELU MLP block with affine-free LayerNorms (the official DiTBlock)."""
+    block = nn.TransformerEncoderLayer(
+        hidden_size,
+        num_heads,
+        dim_feedforward=int(hidden_size * mlp_ratio),
+        dropout=0.0,
+        # A partial (not nn.GELU) keeps torch off the fused inference fast path, which only knows exact GELU.
+        activation=partial(F.gelu, approximate="tanh"),
+        layer_norm_eps=_LN_EPS,
+        batch_first=True,
+        norm_first=True,
+    )
+    # The official blocks' LayerNorms have no weight or bias.
+    block.norm1 = nn.LayerNorm(hidden_size, eps=_LN_EPS, elementwise_affine=False)
+    block.norm2 = nn.LayerNorm(hidden_size, eps=_LN_EPS, elementwise_affine=False)
+    return block
+
+
+class DiTActionHead(nn.Module):
+    """Diffusion-transformer action head mapping condition tokens (B, N, Dc) to an action chunk (B, H, A).
+
+    `loss` is the training objective (L_action), `sample` the DDIM sampler. The network runs in the dtype of
+    its weights (float32 by default) even under an outer autocast.
+    """
+
+    def __init__(
+        self,
+        condition_dim: int,
+        action_dim: int,
+        chunk_size: int,
+        num_condition_tokens: int = 6,
+        hidden_size: int = 1024,
+        num_layers: int = 24,
+        num_heads: int = 16,
+        mlp_ratio: float = 4.0,
+        num_train_timesteps: int = 100,
+        num_inference_steps: int = 10,
+        repeated_diffusion_steps: int = 8,
+        condition_dropout: float = 0.1,
+        state_dim: int | None = None,
+    ):
+        super().__init__()
+        if not 0.0 <= condition_dropout <= 1.0:
+            raise ValueError(f"condition_dropout must be in [0, 1], got {condition_dropout}")
+        if repeated_diffusion_steps < 1:
+            raise ValueError(f"repeated_diffusion_steps must be >= 1, got {repeated_diffusion_steps}")
+        self.condition_dim = condition_dim
+        self.action_dim = action_dim
+        self.chunk_size = chunk_size
+        self.num_condition_tokens = num_condition_tokens
+        self.state_dim = state_dim
+        self.num_inference_steps = num_inference_steps
+        self.repeated_diffusion_steps = repeated_diffusion_steps
+        self.condition_dropout = condition_dropout
+
+        self.action_embedder = nn.Linear(action_dim, hidden_size)
+        # Official DiT embedding: cos first, frequencies exp(-ln(1e4)·i/128) over the raw integer step.
+        self.timestep_proj = Timesteps(_TIMESTEP_FREQ_DIM, flip_sin_to_cos=True, downscale_freq_shift=0)
+        self.timestep_embedder = TimestepEmbedding(_TIMESTEP_FREQ_DIM, hidden_size, act_fn="silu")
+        self.condition_embedder = nn.Linear(condition_dim, hidden_size)
+        self.state_embedder = nn.Linear(state_dim, hidden_size) if state_dim is not None else None
+        self.null_condition = nn.Parameter(torch.empty(1, condition_dim))
+        self.num_prefix_tokens = num_condition_tokens + (1 if state_dim is not None else 0)
+        self.pos_embed = nn.Parameter(
+            torch.randn(self.num_prefix_tokens + chunk_size, hidden_size) * hidden_size**-0.5
+        )
+        self.blocks = nn.ModuleList(_dit_block(hidden_size, num_heads, mlp_ratio) for _ in range(num_layers))
+        self.final_norm = nn.LayerNorm(hidden_size, eps=_LN_EPS, elementwise_affine=False)
+        self.final_proj = nn.Linear(hidden_size, action_dim)
+        self._init_weights()
+
+        # Parameter-free helpers, kept out of state_dict.
+        self.noise_scheduler = DDPMScheduler(
+            num_train_timesteps=num_train_timesteps,
+            beta_schedule=_BETA_SCHEDULE,
+            prediction_type="epsilon",
+            clip_sample=False,
+        )
+        self.sample_scheduler = DDIMScheduler(
+            num_train_timesteps=num_train_timesteps,
+            beta_schedule=_BETA_SCHEDULE,
+            prediction_type="epsilon",
+            clip_sample=False,
+            # IDDPM's respaced DDIM uses alpha_bar_prev = 1 after t = 0, so the last step returns the x0 estimate.
+            set_alpha_to_one=True,
+            timestep_spacing="leading",
+            steps_offset=0,
+        )
+
+    def _init_weights(self) -> None:
+        """CogACT/DiT initialisation: xavier linears, N(0, 0.02) embedders, zero output layer."""
+        for module in self.modules():
+            if isinstance(module, nn.Linear):
+                nn.init.xavier_uniform_(module.weight)
+                nn.init.zeros_(module.bias)
+        # MultiheadAttention already gives in_proj_weight xavier_uniform and in_proj_bias zeros.
+        embedders = [
+            self.action_embedder,
+            self.condition_embedder,
+            self.timestep_embedder.linear_1,
+            self.timestep_embedder.linear_2,
+        ]
+        if self.state_embedder is not None:
+            embedders.append(self.state_embedder)
+        for linear in embedders:
+            nn.init.normal_(linear.weight, std=0.02)
+        nn.init.normal_(self.null_condition, std=0.02)
+        nn.init.zeros_(self.final_proj.weight)
+        nn.init.zeros_(self.final_proj.bias)
+
+    def _no_autocast(self) -> torch.autocast:
+        return torch.autocast(device_type=self.pos_embed.device.type, enabled=False)
+
+    def forward(
+        self,
+        noisy_actions: Tensor,
+        timesteps: Tensor,
+        condition: Tensor,
+        state: Tensor | None = None,
+        drop_condition: Tensor | None = None,
+        action_is_pad: Tensor | None = None,
+    ) -> Tensor:
+        """Predict the noise ε (B, H, A) in `noisy_actions` at integer diffusion `timesteps` (B,).
+
+        `drop_condition` (B,) bool replaces a sample's condition tokens by `null_condition`;
+        `action_is_pad` (B, H) bool hides padded action tokens from attention.
+        """
+        if condition.shape[1:] != (self.num_condition_tokens, self.condition_dim):
+            raise ValueError(
+                f"condition must be (B, {self.num_condition_tokens}, {self.condition_dim}), "
+                f"got {tuple(condition.shape)}"
+            )
+        if noisy_actions.shape[1:] != (self.chunk_size, self.action_dim):
+            raise ValueError(
+                f"actions must be (B, {self.chunk_size}, {self.action_dim}), got {tuple(noisy_actions.shape)}"
+            )
+        if (state is None) != (self.state_embedder is None):
+            raise ValueError("state must be given exactly when the head was built with state_dim")
+        dtype = self.pos_embed.dtype
+        with self._no_autocast():
+            condition = condition.to(dtype)
+            if drop_condition is not None:
+                null = self.null_condition.expand_as(condition)
+                condition = torch.where(drop_condition[:, None, None], null, condition)
+            t_emb = self.timestep_embedder(self.timestep_proj(timesteps).to(dtype))[:, None]
+            prefix = [self.condition_embedder(condition) + t_emb]
+            if self.state_embedder is not None:
+                prefix.append(self.state_embedder(state.to(dtype))[:, None] + t_emb)
+            x = torch.cat([*prefix, self.action_embedder(noisy_actions.to(dtype))], dim=1) + self.pos_embed
+
+            key_padding_mask = None
+            if action_is_pad is not None and action_is_pad.any():
+                prefix_valid = action_is_pad.new_zeros(action_is_pad.shape[0], self.num_prefix_tokens)
+                key_padding_mask = torch.cat([prefix_valid, action_is_pad], dim=1)
+            for block in self.blocks:
+                x = block(x, src_key_padding_mask=key_padding_mask)
+            return self.final_proj(self.final_norm(x[:, -self.chunk_size :]))
+
+    def loss(
+        self,
+        condition: Tensor,
+        actions: Tensor,
+        action_is_pad: Tensor | None = None,
+        state: Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> Tensor:
+        """ε-prediction MSE over the valid steps of `repeated_diffusion_steps` noise draws per sample.
+
+        Padded steps (`action_is_pad`, (B, H) bool) neither enter the loss nor are attended to, so their
+        content has no effect. Condition dropout (to `null_condition`) applies in train mode only.
+        `generator` must live on `actions.device`.
+        """
+        r = self.repeated_diffusion_steps
+        device = actions.device
+        with self._no_autocast():
+            actions = actions.float().repeat(r, 1, 1)
+            condition = condition.repeat(r, 1, 1)
+            state = state.repeat(r, 1) if state is not None else None
+            pad = action_is_pad.bool().repeat(r, 1) if action_is_pad is not None else None
+            n = actions.shape[0]
+
+            noise = torch.randn(actions.shape, generator=generator, device=device)
+            timesteps = torch.randint(
+                0, self.noise_scheduler.config.num_train_timesteps, (n,), generator=generator, device=device
+            )
+            drop = None
+            if self.training and self.condition_dropout > 0:
+                drop = torch.rand(n, generator=generator, device=device) < self.condition_dropout
+            noisy = self.noise_scheduler.add_noise(actions, noise, timesteps)
+            pred = self(noisy, timesteps, condition, state, drop_condition=drop, action_is_pad=pad)
+
+            err = (pred.float() - noise) ** 2
+            if pad is None:
+                return err.mean()
+            valid = (~pad).unsqueeze(-1).to(err.dtype)
+            # clamp: an all-padded batch gives 0 (with a grad_fn) instead of 0/0.
+            return (err * valid).sum() / (valid.sum() * self.action_dim).clamp_min(1.0)
+
+    @torch.no_grad()
+    def sample(
+        self,
+        condition: Tensor,
+        state: Tensor | None = None,
+        generator: torch.Generator | None = None,
+        num_inference_steps: int | None = None,
+        guidance_scale: float = 0.0,
+    ) -> Tensor:
+        """Denoise Gaussian noise into a float32 action chunk (B, H, A) with η = 0 DDIM.
+
+        `guidance_scale` 0 samples conditionally (the official setting); > 0 applies classifier-free
+        guidance ε_null + s·(ε_cond − ε_null) with the learned null condition (s = 1 equals no guidance).
+        `generator` must live on `condition.device`.
+        """
+        if guidance_scale < 0:
+            raise ValueError(f"guidance_scale must be >= 0, got {guidance_scale}")
+        b, device = condition.shape[0], condition.device
+        scheduler = self.sample_scheduler
+        scheduler.set_timesteps(num_inference_steps or self.num_inference_steps)
+        use_cfg = guidance_scale > 0
+        drop = None
+        with self._no_autocast():
+            x = torch.randn(
+                (b, self.chunk_size, self.action_dim), generator=generator, device=device, dtype=torch.float32
+            )
+            if use_cfg:
+                condition = condition.repeat(2, 1, 1)
+                state = state.repeat(2, 1) if state is not None else None
+                drop = torch.arange(2 * b, device=device) >= b
+            for t in scheduler.timesteps:
+                model_in = x.repeat(2, 1, 1) if use_cfg else x
+                timesteps = t.to(device).expand(model_in.shape[0])
+                eps = self(model_in, timesteps, condition, state, drop_condition=drop)
+                eps = eps.float()
+                if use_cfg:
+                    eps_cond, eps_null = eps.chunk(2)
+                    eps = eps_null + guidance_scale * (eps_cond - eps_null)
+                x = scheduler.step(eps, t, x, eta=0.0).prev_sample
+        return x

@@ -1,0 +1,194 @@
+"""Configuration of the Mantis policy (Disentangled Visual Foresight VLA).
+
+Defaults are the paper's architecture: Qwen2.5-VL-3B-Instruct backbone, 9 [LAT] / 6 [ACT] / 3 [GAP]-per-gap meta
+queries, a 12-layer connector feeding Sana 600M 512px over DC-AE f32c32 latents (the DVF head), and a DiT-L action
+head over 4-step chunks. `configs/policy/mantis_tiny.json` swaps every pretrained part for a small random-init
+config that trains on a CPU and needs no download.
+"""
+
+from dataclasses import dataclass, field
+
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.types import NormalizationMode
+from lerobot.optim.optimizers import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+PAPER_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
+PAPER_SANA = "Efficient-Large-Model/Sana_600M_512px_diffusers"
+INFERENCE_MODES = ("chunk",)
+DTYPES = ("float32", "bfloat16")
+
+
+@PreTrainedConfig.register_subclass("mantis")
+@dataclass
+class MantisConfig(PreTrainedConfig):
+    # Inputs / outputs.
+    chunk_size: int = 4
+    n_action_steps: int = 4
+    primary_camera: str | None = None  # default: the first image feature
+    wrist_camera: str | None = None  # default: the second image feature, if any
+    primary_image_size: int = 512
+    wrist_image_size: int = 256
+    camera_dropout: float = 0.1  # each input camera is blanked with this probability in training
+    use_state: bool = False  # the paper uses no robot state
+    inference_mode: str = "chunk"
+
+    normalization_mapping: dict[str, NormalizationMode] = field(
+        default_factory=lambda: {
+            "VISUAL": NormalizationMode.IDENTITY,
+            "STATE": NormalizationMode.MEAN_STD,
+            "ACTION": NormalizationMode.MIN_MAX,
+        }
+    )
+
+    # Backbone: pretrained weights from `vlm_name` unless `vlm_config` (a Qwen2_5_VLConfig dict) is given.
+    vlm_name: str | None = PAPER_VLM
+    vlm_config: dict | None = None
+    # Tokenizer + image processor from `processor_name`; None builds the offline tiny processor in code.
+    processor_name: str | None = PAPER_VLM
+    base_vocab_size: int | None = None  # rows of the embedding before the Mantis tokens were appended
+    min_pixels: int = 224 * 224
+    max_pixels: int = 960 * 24 * 24
+    max_instruction_tokens: int = 256
+    num_latent_queries: int = 9
+    num_action_queries: int = 6
+    num_gap_queries: int = 3
+    max_gap: int = 6
+    foresight_gap: int | None = None  # frames between o_t and the DVF target; None = chunk_size
+    gradient_checkpointing: bool = False
+
+    # DVF head.
+    use_dvf: bool = True
+    dvf_residual: bool = (
+        True  # feed the current frame's visual tokens to the connector (False = "flawed-DVF")
+    )
+    dvf_image_size: int = 512
+    connector_num_layers: int = 12
+    connector_num_heads: int = 32
+    connector_intermediate_size: int = 8192
+    sana_name: str | None = PAPER_SANA
+    sana_config: dict | None = None
+    vae_name: str | None = PAPER_SANA
+    vae_config: dict | None = None
+    dvf_num_inference_steps: int = 30
+
+    # Action head (DiT-L).
+    action_head_hidden_size: int = 1024
+    action_head_num_layers: int = 24
+    action_head_num_heads: int = 16
+    action_head_mlp_ratio: float = 4.0
+    action_num_train_timesteps: int = 100
+    action_num_inference_steps: int = 10
+    repeated_diffusion_steps: int = 8
+    condition_dropout: float = 0.1
+
+    # Loss weights: loss = dvf_loss_weight * L_DVF + action_loss_weight * L_action (+ language_loss_weight * L_lang).
+    dvf_loss_weight: float = 0.1
+    action_loss_weight: float = 1.0
+    language_loss_weight: float = 0.0
+
+    # Precision of the backbone and heads' weights ("float32" or "bfloat16"); also drives Accelerate in training.
+    dtype: str = "float32"
+
+    # Optimizer / scheduler presets (the paper's LIBERO fine-tune recipe).
+    optimizer_lr: float = 1e-4
+    optimizer_betas: tuple[float, float] = (0.9, 0.95)
+    optimizer_eps: float = 1e-8
+    optimizer_weight_decay: float = 0.1
+    optimizer_grad_clip_norm: float = 0.5
+    scheduler_warmup_steps: int = 500
+    scheduler_decay_steps: int = 30_000
+    scheduler_decay_lr: float = 1e-5
+
+    push_to_hub: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.n_action_steps > self.chunk_size:
+            raise ValueError(
+                f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size}): "
+                "lower --policy.n_action_steps or raise --policy.chunk_size."
+            )
+        if self.inference_mode not in INFERENCE_MODES:
+            raise ValueError(f"inference_mode must be one of {INFERENCE_MODES}, got {self.inference_mode!r}.")
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}.")
+        if not 1 <= self.gap <= self.max_gap:
+            raise ValueError(
+                f"The foresight gap ({self.gap}) must lie in 1..max_gap ({self.max_gap}): "
+                "set --policy.foresight_gap or --policy.max_gap."
+            )
+        if self.vlm_name is None and self.vlm_config is None:
+            raise ValueError("Set either --policy.vlm_name (pretrained backbone) or --policy.vlm_config.")
+
+    @property
+    def gap(self) -> int:
+        """Frames between the current observation and the DVF target (the paper: the chunk length)."""
+        return self.chunk_size if self.foresight_gap is None else self.foresight_gap
+
+    @property
+    def observation_delta_indices(self) -> list[int] | None:
+        # The current frame plus the future frame the DVF head predicts; only while training it.
+        return [0, self.gap] if self.use_dvf else None
+
+    @property
+    def action_delta_indices(self) -> list[int]:
+        return list(range(self.chunk_size))
+
+    @property
+    def reward_delta_indices(self) -> None:
+        return None
+
+    @property
+    def camera_keys(self) -> tuple[str, str | None]:
+        """The (primary, wrist) camera feature keys, resolved against the input features."""
+        images = list(self.image_features)
+        primary = self.primary_camera or (images[0] if images else f"{OBS_IMAGES}.front")
+        wrist = self.wrist_camera or next((k for k in images if k != primary), None)
+        return primary, wrist
+
+    def validate_features(self) -> None:
+        images = self.image_features
+        if not images:
+            raise ValueError(
+                f"Mantis needs at least one camera among the input features (keys starting with '{OBS_IMAGES}.'); "
+                f"got {sorted(self.input_features)}."
+            )
+        primary, wrist = self.camera_keys
+        for role, key in (("primary_camera", primary), ("wrist_camera", wrist)):
+            if key is not None and key not in images:
+                raise ValueError(
+                    f"--policy.{role}={key!r} is not an image feature of this dataset/env; "
+                    f"available cameras: {sorted(images)}."
+                )
+        if self.use_state and self.robot_state_feature is None:
+            raise ValueError(f"--policy.use_state=true needs a '{OBS_STATE}' input feature.")
+        if self.action_feature is None:
+            raise ValueError(f"Mantis needs an '{ACTION}' output feature.")
+
+    @property
+    def action_dim(self) -> int:
+        return self.output_features[ACTION].shape[0]
+
+    @property
+    def state_dim(self) -> int | None:
+        state = self.robot_state_feature
+        return state.shape[0] if (self.use_state and state is not None) else None
+
+    def get_optimizer_preset(self) -> AdamWConfig:
+        return AdamWConfig(
+            lr=self.optimizer_lr,
+            betas=self.optimizer_betas,
+            eps=self.optimizer_eps,
+            weight_decay=self.optimizer_weight_decay,
+            grad_clip_norm=self.optimizer_grad_clip_norm,
+        )
+
+    def get_scheduler_preset(self) -> CosineDecayWithWarmupSchedulerConfig:
+        return CosineDecayWithWarmupSchedulerConfig(
+            peak_lr=self.optimizer_lr,
+            decay_lr=self.scheduler_decay_lr,
+            num_warmup_steps=self.scheduler_warmup_steps,
+            num_decay_steps=self.scheduler_decay_steps,
+        )

@@ -1,0 +1,210 @@
+"""gymnasium-robotics Fetch tasks as a LeRobot env (`--env.type=fetch`), seen through a front and a wrist camera.
+
+Observations follow what `lerobot.envs.utils.preprocess_observation` expects:
+``{"pixels": {"front": HWC uint8, "wrist": HWC uint8}, "agent_pos": float32}``, which become
+``observation.images.front``, ``observation.images.wrist`` and ``observation.state``. ``agent_pos`` is
+the Fetch ``observation`` vector followed by the ``desired_goal``. Each episode carries a natural-language
+``task_description`` picked from its reset seed (see `lerobot_mantis.envs.instructions`).
+"""
+
+import os
+
+# Headless rendering (Mesa's software EGL works without a GPU); must be set before mujoco is imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import functools
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.envs.configs import EnvConfig
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+
+from lerobot_mantis.envs.instructions import check_instruction_set, instruction_for
+
+HIDDEN_GEOM_GROUP = 3  # MuJoCo renders geom groups 0-2 by default
+# Length of `agent_pos` per task: the Fetch "observation" vector plus the 3-D desired goal.
+STATE_DIMS = {"FetchReach-v4": 10 + 3, "FetchPush-v4": 25 + 3, "FetchPickAndPlace-v4": 25 + 3}
+SUPPORTED_TASKS = tuple(STATE_DIMS)
+# Closer than gymnasium-robotics' default view, so that the 5 cm block stays visible at 128 px, while still
+# framing the whole object and goal range (targets up to 45 cm in the air included).
+FRONT_CAMERA_CONFIG = {
+    "distance": 1.0,
+    "azimuth": 150.0,
+    "elevation": -40.0,
+    "lookat": np.array([1.3, 0.75, 0.55]),
+}
+# The model's own `gripper_camera_rgb` sits 3.5 cm below the fingertips and ends up under the table top while
+# grasping. Instead the wrist view is a camera 10 cm behind and 8 cm above the grip point, looking down past
+# the fingers. Fetch never rotates its gripper, so following the grip point is a rigid wrist mount.
+WRIST_CAMERA_CONFIG = {"distance": 0.2, "azimuth": 0.0, "elevation": -40.0}
+WRIST_LOOKAT_OFFSET = np.array([0.05, 0.0, -0.05])  # from the grip point, below and ahead of the fingertips
+
+
+def check_task(task: str) -> None:
+    """Raise a ValueError naming the valid tasks if `task` is not a supported Fetch id."""
+    if task not in SUPPORTED_TASKS:
+        raise ValueError(
+            f"Unsupported Fetch task {task!r}. Valid tasks: {', '.join(SUPPORTED_TASKS)} "
+            "(FetchSlide-v4 is not supported: no scripted expert solves it)."
+        )
+
+
+class FetchPixelObservation(gym.ObservationWrapper):
+    """Replaces Fetch's state dict by front/wrist camera images plus a float32 state, and adds an instruction.
+
+    The raw gymnasium-robotics observation dict of the latest step is kept in `last_raw_observation`
+    for scripted experts. GL contexts are only created by the first reset, so building the env in a parent
+    process (AsyncVectorEnv probes one for its spaces) opens none there.
+    """
+
+    def __init__(self, env: gym.Env, wrist_size: int = 64, instruction_set: str = "id"):
+        super().__init__(env)
+        self.task = env.spec.id
+        self.instruction_set = instruction_set
+        self.task_description = instruction_for(self.task, 0, instruction_set)
+        self.last_raw_observation: dict | None = None
+        self.wrist_size = wrist_size
+        self._wrist_renderer = None
+        self._wrist_camera = None
+
+        model = env.unwrapped.model
+        # The offscreen framebuffer is sized from the front view; the wrist renderer needs room too.
+        model.vis.global_.offwidth = max(model.vis.global_.offwidth, wrist_size)
+        model.vis.global_.offheight = max(model.vis.global_.offheight, wrist_size)
+        # Hide the mocap target's 2 m long axis markers (visual-only geoms) from both cameras: they clutter the
+        # images and would show the controller's target rather than the robot.
+        model.geom_group[model.geom_bodyid == model.body("robot0:mocap").id] = HIDDEN_GEOM_GROUP
+        front_shape = (env.unwrapped.height, env.unwrapped.width, 3)
+        state_dim = (
+            env.observation_space["observation"].shape[0] + env.observation_space["desired_goal"].shape[0]
+        )
+        self.observation_space = gym.spaces.Dict(
+            {
+                "pixels": gym.spaces.Dict(
+                    {
+                        "front": gym.spaces.Box(0, 255, front_shape, dtype=np.uint8),
+                        "wrist": gym.spaces.Box(0, 255, (wrist_size, wrist_size, 3), dtype=np.uint8),
+                    }
+                ),
+                "agent_pos": gym.spaces.Box(-np.inf, np.inf, (state_dim,), dtype=np.float32),
+            }
+        )
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Reset the episode and pick its instruction from `seed` (or from the env's RNG when unseeded)."""
+        observation, info = super().reset(seed=seed, options=options)
+        episode_seed = seed if seed is not None else int(self.np_random.integers(2**31))
+        self.task_description = instruction_for(self.task, episode_seed, self.instruction_set)
+        return observation, info
+
+    def observation(self, observation: dict) -> dict:
+        """Render both cameras and build the flat state for the current simulator state."""
+        self.last_raw_observation = observation
+        state = np.concatenate([observation["observation"], observation["desired_goal"]]).astype(np.float32)
+        return {"pixels": {"front": self.render(), "wrist": self._render_wrist()}, "agent_pos": state}
+
+    def render(self) -> np.ndarray:
+        """The front camera frame, HWC uint8 (contiguous: MuJoCo's renderer returns a flipped view)."""
+        return np.ascontiguousarray(self.env.render())
+
+    def _render_wrist(self) -> np.ndarray:
+        data = self.env.unwrapped.data
+        if self._wrist_renderer is None:
+            import mujoco
+
+            self._wrist_renderer = mujoco.Renderer(self.env.unwrapped.model, self.wrist_size, self.wrist_size)
+            self._wrist_camera = mujoco.MjvCamera()
+            for name, value in WRIST_CAMERA_CONFIG.items():
+                setattr(self._wrist_camera, name, value)
+        self._wrist_camera.lookat[:] = data.site("robot0:grip").xpos + WRIST_LOOKAT_OFFSET
+        # Rendered after the front view, whose render callback has already moved the target site.
+        self._wrist_renderer.update_scene(data, camera=self._wrist_camera)
+        return self._wrist_renderer.render()
+
+    def close(self):
+        if self._wrist_renderer is not None:
+            self._wrist_renderer.close()
+            self._wrist_renderer = None
+        super().close()
+
+
+def make_fetch_env(
+    task: str,
+    front_size: int = 128,
+    wrist_size: int = 64,
+    episode_length: int = 50,
+    instruction_set: str = "id",
+) -> FetchPixelObservation:
+    """Build one pixel Fetch env (module-level so that AsyncVectorEnv can pickle it to its workers)."""
+    import gymnasium_robotics  # noqa: F401  (registers the Fetch ids in this process)
+
+    check_task(task)
+    env = gym.make(
+        task,
+        render_mode="rgb_array",
+        width=front_size,
+        height=front_size,
+        max_episode_steps=episode_length,
+        default_camera_config=FRONT_CAMERA_CONFIG,
+        disable_env_checker=True,
+    )
+    return FetchPixelObservation(env, wrist_size=wrist_size, instruction_set=instruction_set)
+
+
+@EnvConfig.register_subclass("fetch")
+@dataclass
+class FetchEnv(EnvConfig):
+    """LeRobot config for the pixel Fetch envs: ``--env.type=fetch --env.task=FetchPush-v4``."""
+
+    task: str = "FetchPush-v4"
+    fps: int = 25
+    episode_length: int = 50
+    front_size: int = 128
+    wrist_size: int = 64
+    instruction_set: str = "id"  # "id" (training paraphrases) or "heldout" (unseen paraphrases)
+
+    def __post_init__(self):
+        check_task(self.task)
+        check_instruction_set(self.instruction_set)
+        for name in ("front_size", "wrist_size", "episode_length"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}.")
+        camera_sizes = {"front": self.front_size, "wrist": self.wrist_size}
+        self.features = {
+            ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
+            "agent_pos": PolicyFeature(type=FeatureType.STATE, shape=(STATE_DIMS[self.task],)),
+            **{
+                f"pixels/{camera}": PolicyFeature(type=FeatureType.VISUAL, shape=(size, size, 3))
+                for camera, size in camera_sizes.items()
+            },
+        }
+        self.features_map = {
+            ACTION: ACTION,
+            "agent_pos": OBS_STATE,
+            **{f"pixels/{camera}": f"{OBS_IMAGES}.{camera}" for camera in camera_sizes},
+        }
+
+    @property
+    def gym_kwargs(self) -> dict:
+        """Keyword arguments of `make_fetch_env` besides the task."""
+        return {
+            "front_size": self.front_size,
+            "wrist_size": self.wrist_size,
+            "episode_length": self.episode_length,
+            "instruction_set": self.instruction_set,
+        }
+
+    def create_envs(
+        self, n_envs: int, use_async_envs: bool = False
+    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
+        """`{"fetch": {0: VectorEnv}}` of `n_envs` copies; async workers use forkserver like LeRobot's own envs."""
+        env_fn = functools.partial(make_fetch_env, self.task, **self.gym_kwargs)
+        # As in EnvConfig.create_envs: the last step's info (is_success) arrives in info["final_info"].
+        autoreset = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
+        if use_async_envs and n_envs > 1:
+            vector_env = gym.vector.AsyncVectorEnv([env_fn] * n_envs, context="forkserver", **autoreset)
+        else:
+            vector_env = gym.vector.SyncVectorEnv([env_fn] * n_envs, **autoreset)
+        return {self.type: {0: vector_env}}

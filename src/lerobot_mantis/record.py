@@ -1,0 +1,252 @@
+"""Record scripted-expert Fetch demonstrations as a LeRobotDataset (v3, PNG image storage).
+
+``mantis-record --task FetchPush-v4 --episodes 100 --root data/fetch_push`` runs the expert on seeds
+``seed .. seed+episodes-1`` and keeps the successful episodes (all of them with ``--keep-failures``). The
+dataset uses the keys the ``fetch`` env gives a policy at evaluation time: ``observation.images.front``,
+``observation.images.wrist``, ``observation.state`` and ``action``, at 25 fps, with the episode's
+instruction as the per-frame ``task``.
+
+Interrupt safety: the dataset is written into a hidden staging folder next to ``root`` and renamed to
+``root`` only once finalized, so ``root`` never holds a half-written dataset. On Ctrl-C (KeyboardInterrupt)
+the unfinished episode is dropped, the finished ones are finalized and moved to ``root`` (nothing is
+left if none had finished), and the interrupt is re-raised. Ctrl-C during ``save_episode`` is held until
+the episode is written. Any other exception discards the staging folder and leaves nothing.
+"""
+
+import argparse
+import contextlib
+import shutil
+import signal
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import datasets
+from lerobot.configs import FeatureType
+from lerobot.datasets import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
+from tqdm import tqdm
+
+from lerobot_mantis.envs.fetch import FetchEnv, FetchPixelObservation, check_task, make_fetch_env
+from lerobot_mantis.envs.instructions import INSTRUCTION_SETS, check_instruction_set
+from lerobot_mantis.experts import make_expert
+
+IMAGE_WRITER_THREADS = 2  # PNG encoding off the simulation thread
+
+
+def dataset_features(env_cfg: FetchEnv) -> dict:
+    """LeRobotDataset features matching what `env_cfg` feeds a policy (same keys, HWC images, float32)."""
+    features = {}
+    for key, feature in env_cfg.features.items():
+        if feature.type is FeatureType.VISUAL:
+            spec = {"dtype": "image", "shape": feature.shape, "names": ["height", "width", "channels"]}
+        else:
+            spec = {"dtype": "float32", "shape": feature.shape, "names": None}
+        features[env_cfg.features_map[key]] = spec
+    return features
+
+
+@contextlib.contextmanager
+def _interrupts_deferred():
+    """Hold a Ctrl-C that arrives inside the block and raise it when the block is done."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be installed from the main thread
+        return
+    received = []
+    previous = signal.signal(signal.SIGINT, lambda *_: received.append(True))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if received:
+        raise KeyboardInterrupt
+
+
+@contextlib.contextmanager
+def _datasets_progress_bars_disabled():
+    """Silence the `datasets` "Map" bars printed by every save_episode, which garble the episode bar."""
+    was_enabled = datasets.is_progress_bar_enabled()
+    datasets.disable_progress_bars()
+    try:
+        yield
+    finally:
+        if was_enabled:
+            datasets.enable_progress_bars()
+
+
+def _record_episode(env: FetchPixelObservation, expert, dataset: LeRobotDataset, seed: int) -> bool:
+    """Run the expert for one episode, adding every (observation, action) frame; return its success."""
+    observation, _ = env.reset(seed=seed)
+    expert.reset()
+    terminated = truncated = False
+    while not (terminated or truncated):
+        action = expert(env.last_raw_observation)
+        frame = {f"{OBS_IMAGES}.{camera}": image for camera, image in observation["pixels"].items()}
+        frame.update({OBS_STATE: observation["agent_pos"], ACTION: action, "task": env.task_description})
+        dataset.add_frame(frame)
+        observation, _, terminated, truncated, info = env.step(action)
+    return bool(info["is_success"])
+
+
+def _record_episodes(
+    dataset: LeRobotDataset, env_cfg: FetchEnv, seeds: range, keep_failures: bool, progress: bool
+) -> tuple[int, int, bool]:
+    """Record one expert episode per seed into `dataset`; return (episodes run, successes, interrupted)."""
+    env = make_fetch_env(env_cfg.task, **env_cfg.gym_kwargs)
+    expert = make_expert(env_cfg.task)
+    episodes_run = successes = 0
+    try:
+        for seed in tqdm(seeds, desc=f"recording {env_cfg.task}", disable=not progress):
+            success = _record_episode(env, expert, dataset, seed)
+            with _interrupts_deferred():
+                if success or keep_failures:
+                    dataset.save_episode()
+                else:
+                    dataset.clear_episode_buffer()
+                episodes_run += 1
+                successes += success
+    except KeyboardInterrupt:
+        dataset.clear_episode_buffer()
+        return episodes_run, successes, True
+    finally:
+        env.close()
+    return episodes_run, successes, False
+
+
+def record_dataset(
+    task: str,
+    episodes: int,
+    root: str | Path,
+    seed: int = 0,
+    front_size: int = 128,
+    wrist_size: int = 64,
+    episode_length: int = 50,
+    instruction_set: str = "id",
+    keep_failures: bool = False,
+    repo_id: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Record `episodes` expert episodes of `task` into a new LeRobotDataset at `root`; return a summary.
+
+    The summary holds `root`, `repo_id`, `task`, `episodes_run`, `episodes_kept`, `frames`,
+    `expert_success_rate` and `seconds`. See the module docstring for what an interrupt leaves behind.
+    """
+    root = Path(root)
+    check_task(task)
+    check_instruction_set(instruction_set)
+    if episodes <= 0:
+        raise ValueError(f"episodes must be a positive number of episodes to run, got {episodes}.")
+    if root.exists():
+        raise FileExistsError(
+            f"{root} already exists. LeRobotDataset.create needs a new folder: pass another --root, "
+            "or delete the old dataset first."
+        )
+    repo_id = repo_id or f"local/{root.name}"
+    env_cfg = FetchEnv(
+        task=task,
+        front_size=front_size,
+        wrist_size=wrist_size,
+        episode_length=episode_length,
+        instruction_set=instruction_set,
+    )
+    start = time.perf_counter()
+    root.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
+    try:
+        dataset = LeRobotDataset.create(
+            repo_id,
+            fps=env_cfg.fps,
+            features=dataset_features(env_cfg),
+            root=staging / "dataset",
+            use_videos=False,
+            image_writer_threads=IMAGE_WRITER_THREADS,
+        )
+        try:
+            with _datasets_progress_bars_disabled():
+                episodes_run, successes, interrupted = _record_episodes(
+                    dataset, env_cfg, range(seed, seed + episodes), keep_failures, progress
+                )
+        finally:
+            # Also on errors: stops the image-writer threads before the staging folder is deleted.
+            with _interrupts_deferred():
+                dataset.finalize()
+        if dataset.num_episodes > 0:
+            (staging / "dataset").rename(root)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+    if interrupted:
+        kept = (
+            f"kept its {dataset.num_episodes} finished episodes in {root}"
+            if root.exists()
+            else "kept nothing"
+        )
+        print(f"Recording interrupted after {episodes_run} episodes: {kept}.", file=sys.stderr)
+        raise KeyboardInterrupt
+    if dataset.num_episodes == 0:
+        raise RuntimeError(
+            f"The {task} expert solved none of the {episodes} episodes, so nothing was written. "
+            "Pass --keep-failures to record them anyway."
+        )
+    return {
+        "root": str(root),
+        "repo_id": repo_id,
+        "task": task,
+        "episodes_run": episodes_run,
+        "episodes_kept": dataset.num_episodes,
+        "frames": dataset.num_frames,
+        "expert_success_rate": successes / episodes_run,
+        "seconds": time.perf_counter() - start,
+    }
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="mantis-record", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--task", default="FetchPush-v4", help="Fetch task id (default: %(default)s)")
+    parser.add_argument("--episodes", type=int, required=True, help="expert episodes to run")
+    parser.add_argument("--root", type=Path, required=True, help="new folder for the dataset")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the first episode (default: %(default)s)"
+    )
+    parser.add_argument("--front-size", type=int, default=128, help="front camera side in px")
+    parser.add_argument("--wrist-size", type=int, default=64, help="wrist camera side in px")
+    parser.add_argument("--episode-length", type=int, default=50, help="steps per episode")
+    parser.add_argument("--instruction-set", default="id", choices=INSTRUCTION_SETS, help="paraphrase set")
+    parser.add_argument("--repo-id", default=None, help="dataset repo id (default: local/<root name>)")
+    parser.add_argument("--keep-failures", action="store_true", help="also keep unsuccessful episodes")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point of `mantis-record`."""
+    args = _parse_args(argv)
+    try:
+        summary = record_dataset(
+            task=args.task,
+            episodes=args.episodes,
+            root=args.root,
+            seed=args.seed,
+            front_size=args.front_size,
+            wrist_size=args.wrist_size,
+            episode_length=args.episode_length,
+            instruction_set=args.instruction_set,
+            keep_failures=args.keep_failures,
+            repo_id=args.repo_id,
+        )
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, FileExistsError) as error:
+        print(f"mantis-record: error: {error}", file=sys.stderr)
+        return 2
+    print(
+        f"Kept {summary['episodes_kept']}/{summary['episodes_run']} episodes "
+        f"({summary['frames']} frames, expert success {summary['expert_success_rate']:.0%}) "
+        f"in {summary['seconds']:.0f} s -> {summary['root']} (repo_id {summary['repo_id']})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
