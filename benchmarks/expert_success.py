@@ -9,7 +9,7 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from lerobot_mantis.envs import SUPPORTED_TASKS
+from lerobot_mantis.envs import MULTI_OBJECT_TASKS, SUPPORTED_TASKS
 from lerobot_mantis.experts import expert_success_rate
 from lerobot_mantis.record import record_dataset
 
@@ -24,9 +24,11 @@ def main() -> None:
     args = parser.parse_args()
 
     seeds = range(args.first_seed, args.first_seed + args.seeds)
-    rates = {task: expert_success_rate(task, seeds, progress=True) for task in SUPPORTED_TASKS}
+    rates = {
+        task: expert_success_rate(task, seeds, progress=True) for task in SUPPORTED_TASKS + MULTI_OBJECT_TASKS
+    }
     for task, rate in rates.items():
-        print(f"{task:22s} expert success {rate:6.1%} over seeds {seeds.start}-{seeds.stop - 1}")
+        print(f"{task:24s} expert success {rate:6.1%} over seeds {seeds.start}-{seeds.stop - 1}")
 
     with tempfile.TemporaryDirectory() as scratch:
         root = Path(scratch) / "benchmark"

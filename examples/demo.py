@@ -10,68 +10,14 @@ videos).
 
 import argparse
 import json
-import os
-import re
 import shutil
-import subprocess
 import sys
 from pathlib import Path
 
+from lerobot_mantis.cli_runs import plot_losses, run_logged
+
 REPO = Path(__file__).resolve().parents[1]
 TINY_PRESET = REPO / "configs" / "policy" / "mantis_tiny.json"
-LOG_LINE = re.compile(r"step:(\S+) .*?loss:([\d.]+).*?loss_action:([\d.]+)(?:.*?loss_dvf:([\d.]+))?")
-
-
-def run_logged(command: list[str], log_path: Path) -> None:
-    """Run a CLI, streaming its output to the console and to `log_path`; fail loudly on a non-zero exit."""
-    print("$ " + " ".join(command), flush=True)
-    env = {
-        **os.environ,
-        "HF_HUB_OFFLINE": "1",
-        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-        "PYTHONUNBUFFERED": "1",
-    }
-    with (
-        open(log_path, "w") as log,
-        subprocess.Popen(
-            command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env, cwd=REPO
-        ) as process,
-    ):
-        for line in process.stdout:
-            sys.stdout.write(line)
-            log.write(line)
-    if process.returncode:
-        raise SystemExit(f"{command[0]} failed with exit code {process.returncode}; see {log_path}")
-
-
-def parse_steps(value: str) -> int:
-    """lerobot logs big step numbers as e.g. '1K'."""
-    scale = {"K": 1_000, "M": 1_000_000}.get(value[-1], 1)
-    return int(float(value.rstrip("KM")) * scale)
-
-
-def plot_losses(log_path: Path, out_path: Path) -> Path | None:
-    """Loss curves (total, action, DVF) from lerobot-train's log lines."""
-    rows = [m.groups() for m in map(LOG_LINE.search, log_path.read_text().splitlines()) if m]
-    if not rows:
-        return None
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    steps = [parse_steps(r[0]) for r in rows]
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    for column, label in ((1, "total"), (2, "action (ε-MSE)"), (3, "DVF (flow matching)")):
-        values = [float(r[column]) for r in rows if r[column] is not None]
-        if values:
-            ax.plot(steps[: len(values)], values, label=label)
-    ax.set(xlabel="training step", ylabel="loss", yscale="log", title="Mantis-tiny training losses")
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(out_path, dpi=120)
-    plt.close(fig)
-    return out_path
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -127,6 +73,7 @@ def main(argv: list[str] | None = None) -> None:
                 "--wandb.enable=false",
             ],
             train_log,
+            cwd=REPO,
         )
         plot = plot_losses(train_log, output / "loss_curve.png")
         if plot:
@@ -146,6 +93,7 @@ def main(argv: list[str] | None = None) -> None:
             f"--output_dir={eval_dir}",
         ],
         output / "eval.log",
+        cwd=REPO,
     )
     info = json.loads((eval_dir / "eval_info.json").read_text())
     overall = info["overall"]

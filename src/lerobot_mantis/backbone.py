@@ -9,6 +9,7 @@ the original embedding rows in the official order (LAT block, GAP block, ACT blo
 
 import json
 import os
+from contextlib import nullcontext
 from dataclasses import dataclass
 
 import torch
@@ -20,8 +21,10 @@ from transformers import (
     Qwen2_5_VLForConditionalGeneration,
     Qwen2_5_VLProcessor,
 )
+from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import rotate_half
 
 from .configuration_mantis import MantisConfig
+from .language_data import IGNORE_INDEX, Conversation, assistant_labels
 from .offline_processor import build_offline_processor
 
 SYSTEM_PROMPT = "You will be provided with an image observation and a corresponding instruction."
@@ -82,6 +85,101 @@ class BackboneOutput:
     foresight_states: Tensor  # (B, G + L, D) last-layer states of the [GAP] and [LAT] tokens
     action_states: Tensor  # (B, A, D) last-layer states of the [ACT] tokens
     primary_grid: tuple[int, int]  # (rows, cols) of the primary image's LLM token grid
+    # (B, Np) instruction-text -> primary-image attention, averaged over the chosen layers, heads and text tokens
+    # (row-major over primary_grid); only computed when asked for (ATE).
+    text_to_image_attention: Tensor | None = None
+
+
+def _positions(mask: Tensor) -> tuple[Tensor, Tensor]:
+    """(B, S) bool mask -> (B, K) ascending positions of its True entries, right-padded, and their validity."""
+    length = mask.shape[1]
+    positions = torch.arange(length, device=mask.device).expand_as(mask)
+    count = int(mask.sum(1).max())
+    index = torch.where(mask, positions, length).sort(dim=1).values[:, :count]
+    valid = index < length
+    return index.clamp(max=length - 1), valid
+
+
+class _TextToImageAttention:
+    """The instruction-text -> primary-image attention of chosen decoder layers, from their q/k projections.
+
+    The backbone runs SDPA, which returns no weights (transformers 5 only warns on `output_attentions=True`), and
+    eager attention would build every layer's (S, S) map on every query. Instead forward hooks keep the chosen
+    layers' key projections and the query projections of the instruction rows, plus the rotary tables; after the
+    forward, `result` applies the rotary embedding and the causal/padding mask and takes the post-softmax weights
+    of those rows, for all chosen layers at once, in fp32: O(layers x text x S), no projection recomputed.
+    """
+
+    def __init__(
+        self,
+        modules: list[nn.Module],
+        rotary: nn.Module,
+        text: Tensor,
+        primary: Tensor,
+        attention_mask: Tensor,
+    ):
+        self.modules, self.rotary = modules, rotary
+        self.rows, self.row_valid = _positions(text)
+        self.columns, _ = _positions(primary)
+        positions = torch.arange(text.shape[1], device=text.device)
+        self.visible = (positions <= self.rows[..., None]) & attention_mask.bool()[:, None, :]  # (B, T, S)
+        self.queries: list[Tensor] = []  # per layer (B, T, heads * head_dim)
+        self.keys: list[Tensor] = []  # per layer (B, S, kv_heads * head_dim)
+        self.tables: tuple[Tensor, Tensor] | None = None
+        self.handles = []
+
+    def __enter__(self) -> "_TextToImageAttention":
+        self.handles = [self.rotary.register_forward_hook(self._keep_tables)]
+        for module in self.modules:
+            self.handles += [
+                module.q_proj.register_forward_hook(self._keep_query),
+                module.k_proj.register_forward_hook(self._keep_key),
+            ]
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for handle in self.handles:
+            handle.remove()
+
+    def _keep_query(self, module: nn.Module, args: tuple, output: Tensor) -> None:
+        self.queries.append(output.gather(1, self.rows[..., None].expand(-1, -1, output.shape[-1])))
+
+    def _keep_key(self, module: nn.Module, args: tuple, output: Tensor) -> None:
+        self.keys.append(output)
+
+    def _keep_tables(self, module: nn.Module, args: tuple, output: tuple[Tensor, Tensor]) -> None:
+        self.tables = output  # (cos, sin), each (3, B, S, head_dim): temporal / height / width sections
+
+    @property
+    def result(self) -> Tensor:
+        """(B, Np) attention averaged over the chosen layers, their heads and the instruction tokens."""
+        module = self.modules[0]
+        head_dim, groups, layers = module.head_dim, module.num_key_value_groups, len(self.keys)
+        batch, texts = self.rows.shape
+        # The instruction rows see no key after the last of them (causal), so later keys are left out.
+        length = int(self.rows.max()) + 1
+        # Merge the multimodal sections as apply_multimodal_rotary_pos_emb does, once for every layer.
+        sections = module.config.rope_parameters["mrope_section"] * 2
+        cos, sin = (
+            torch.cat([part[i % 3] for i, part in enumerate(table.split(sections, dim=-1))], dim=-1)[:, None]
+            for table in self.tables
+        )
+        at_rows = self.rows[:, None, :, None].expand(-1, -1, -1, head_dim)
+        query = torch.stack(self.queries).float().view(layers, batch, texts, -1, head_dim).transpose(2, 3)
+        key = torch.stack(self.keys)[:, :, :length].float().view(layers, batch, length, -1, head_dim)
+        key = key.transpose(2, 3)
+        query = query * cos.gather(2, at_rows) + rotate_half(query) * sin.gather(2, at_rows)
+        key = key * cos[..., :length, :] + rotate_half(key) * sin[..., :length, :]
+        # Query head h reads key head h // groups (as repeat_kv lays them out): group the query heads per key head.
+        query = query.reshape(layers, batch, key.shape[2], groups * texts, head_dim)
+        logits = (query @ key.transpose(-1, -2) * module.scaling).view(
+            layers, batch, -1, groups, texts, length
+        )
+        hidden = ~self.visible[:, None, None, :, :length]
+        weights = logits.masked_fill(hidden, float("-inf")).softmax(-1).mean((0, 2, 3))  # (B, T, S')
+        image = weights.gather(-1, self.columns[:, None, :].expand(-1, texts, -1))  # (B, T, Np)
+        valid = self.row_valid[..., None]
+        return (image * valid).sum(1) / valid.sum(1)
 
 
 def _offline_error(what: str, name: str, err: Exception) -> OSError:
@@ -190,9 +288,15 @@ class MantisBackbone(nn.Module):
         header = self.processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
         return header + self.tokens.suffix(gap)
 
-    def pack(self, primary: Tensor, wrist: Tensor | None, instructions: list[str], gap: int) -> BatchFeature:
-        """Tokenize a batch: images are float CHW in [0, 1] (the processor's rescaling is off)."""
-        texts = [self.prompt(text, gap, wrist is not None) for text in instructions]
+    def pack(
+        self, primary: Tensor, wrist: Tensor | None, instructions: list[str], gap: int | list[int]
+    ) -> BatchFeature:
+        """Tokenize a batch: images are float CHW in [0, 1] (the processor's rescaling is off). `gap` is one gap
+        for the whole batch or one per sample (stage 1's multi-gap training)."""
+        gaps = [gap] * len(instructions) if isinstance(gap, int) else list(gap)
+        if len(gaps) != len(instructions):
+            raise ValueError(f"Got {len(gaps)} gaps for {len(instructions)} samples.")
+        texts = [self.prompt(text, g, wrist is not None) for text, g in zip(instructions, gaps, strict=True)]
         primary, wrist = primary.float().cpu(), None if wrist is None else wrist.float().cpu()
         frames = zip(primary, wrist, strict=True) if wrist is not None else ((p,) for p in primary)
         images = [list(f) for f in frames]
@@ -206,8 +310,108 @@ class MantisBackbone(nn.Module):
         )
         return inputs.to(self.vlm.device)
 
-    def forward(self, inputs: BatchFeature, **kwargs) -> BackboneOutput:
-        """Run the VLM once; return the primary visual tokens and the meta-query states."""
+    def pack_conversations(
+        self, conversations: list[Conversation], add_generation_prompt: bool = False
+    ) -> BatchFeature:
+        """Tokenize conversations for the VLM's own causal-LM forward, with `labels` on the assistant answers only.
+
+        Each conversation goes through the chat template and the processor alone, is cut after
+        `language_max_tokens` tokens (never inside an image), and the batch is then left-padded.
+        """
+        tokenizer = self.processor.tokenizer
+        header = tokenizer("<|im_start|>assistant\n", add_special_tokens=False).input_ids
+        end_id = tokenizer.convert_tokens_to_ids("<|im_end|>")
+        newline = tokenizer("\n", add_special_tokens=False).input_ids
+        newline_id = newline[0] if len(newline) == 1 else None
+        rows, pixel_values, grids = [], [], []
+        for conversation in conversations:
+            text = self.processor.apply_chat_template(
+                conversation.messages, tokenize=False, add_generation_prompt=add_generation_prompt
+            )
+            out = self.processor(
+                text=[text],
+                images=conversation.images or None,
+                return_tensors="pt",
+                do_rescale=False,
+                return_mm_token_type_ids=True,
+            )
+            ids, types = out["input_ids"][0], out["mm_token_type_ids"][0]
+            # The last image token is followed by <|vision_end|>: keep both.
+            last_image = int(types.nonzero().max()) + 2 if types.any() else 0
+            keep = max(self.config.language_max_tokens, last_image)
+            ids, types = ids[:keep], types[:keep]
+            rows.append((ids, types, assistant_labels(ids, header, end_id, newline_id)))
+            if conversation.images:
+                pixel_values.append(out["pixel_values"])
+                grids.append(out["image_grid_thw"])
+        length = max(len(ids) for ids, _, _ in rows)
+
+        def left_pad(values: Tensor, fill: int) -> Tensor:
+            return torch.cat([values.new_full((length - len(values),), fill), values])
+
+        batch = {
+            "input_ids": torch.stack([left_pad(ids, tokenizer.pad_token_id) for ids, _, _ in rows]),
+            "attention_mask": torch.stack([left_pad(torch.ones_like(ids), 0) for ids, _, _ in rows]),
+            "mm_token_type_ids": torch.stack([left_pad(types, 0) for _, types, _ in rows]),
+            "labels": torch.stack([left_pad(labels, IGNORE_INDEX) for _, _, labels in rows]),
+        }
+        if pixel_values:
+            batch["pixel_values"] = torch.cat(pixel_values)
+            batch["image_grid_thw"] = torch.cat(grids)
+        return BatchFeature(batch).to(self.vlm.device)
+
+    def language_loss(self, conversations: list[Conversation]) -> Tensor:
+        """L_lang: the VLM's own causal-LM cross-entropy, averaged over the answer tokens of `conversations`."""
+        inputs = self.pack_conversations(conversations)
+        if not (inputs["labels"] != IGNORE_INDEX).any():
+            # Every answer was cut off by language_max_tokens: nothing to supervise (HF's mean would be NaN).
+            return torch.zeros((), device=self.vlm.device)
+        return self.vlm(**inputs, use_cache=False).loss
+
+    @torch.no_grad()
+    def answer_log_likelihood(self, conversations: list[Conversation]) -> Tensor:
+        """(B,) summed log-probability of each conversation's answer tokens, to score candidate answers."""
+        inputs = self.pack_conversations(conversations)
+        labels = inputs.pop("labels")[:, 1:]
+        logits = self.vlm(**inputs, use_cache=False).logits[:, :-1].float()
+        supervised = labels != IGNORE_INDEX
+        log_probs = logits.log_softmax(-1).gather(-1, labels.clamp(min=0).unsqueeze(-1)).squeeze(-1)
+        return (log_probs * supervised).sum(1)
+
+    def _attention_modules(self) -> list[nn.Module]:
+        """The decoder layers' attention modules that ATE averages (`ate_attention_layers`, None = all)."""
+        layers = self.vlm.model.language_model.layers
+        chosen = self.config.ate_attention_layers
+        if chosen is None:
+            return [layer.self_attn for layer in layers]
+        wrong = [i for i in chosen if i >= len(layers)]
+        if wrong:
+            raise ValueError(
+                f"--policy.ate_attention_layers {wrong} out of range: the backbone has {len(layers)} decoder "
+                f"layers (0..{len(layers) - 1})."
+            )
+        return [layers[i].self_attn for i in chosen]
+
+    def _text_and_primary(self, input_ids: Tensor) -> tuple[Tensor, Tensor]:
+        """(B, S) masks of the instruction tokens (after the last image, before the user turn's <|im_end|>) and
+        of the first (primary) image's tokens."""
+        length = input_ids.shape[1]
+        positions = torch.arange(length, device=input_ids.device)
+        image_ends = input_ids == self.vlm.config.vision_end_token_id
+        last_image_end = torch.where(image_ends, positions, -1).amax(1, keepdim=True)
+        first_image_end = torch.where(image_ends, positions, length).amin(1, keepdim=True)
+        after_images = positions > last_image_end
+        im_end = self.processor.tokenizer.convert_tokens_to_ids("<|im_end|>")
+        turn_end = torch.where(after_images & (input_ids == im_end), positions, length).amin(1, keepdim=True)
+        text = after_images & (positions < turn_end)
+        primary = (input_ids == self.image_token_id) & (positions < first_image_end)
+        return text, primary
+
+    def forward(
+        self, inputs: BatchFeature, text_to_image_attention: bool = False, **kwargs
+    ) -> BackboneOutput:
+        """Run the VLM once; return the primary visual tokens and the meta-query states, and with
+        `text_to_image_attention` the instruction -> primary-image attention map (for ATE)."""
         model = self.vlm.model
         input_ids = inputs["input_ids"]
         grid = inputs["image_grid_thw"]
@@ -217,14 +421,25 @@ class MantisBackbone(nn.Module):
         embeds = embeds.masked_scatter(
             (input_ids == self.image_token_id).unsqueeze(-1).expand_as(embeds), flat
         )
-        out = model(
-            input_ids=input_ids,
-            inputs_embeds=embeds,
-            attention_mask=inputs["attention_mask"],
-            image_grid_thw=grid,
-            mm_token_type_ids=inputs["mm_token_type_ids"],
-            **kwargs,
+        probe = (
+            _TextToImageAttention(
+                self._attention_modules(),
+                model.language_model.rotary_emb,
+                *self._text_and_primary(input_ids),
+                inputs["attention_mask"],
+            )
+            if text_to_image_attention
+            else nullcontext()
         )
+        with probe:
+            out = model(
+                input_ids=input_ids,
+                inputs_embeds=embeds,
+                attention_mask=inputs["attention_mask"],
+                image_grid_thw=grid,
+                mm_token_type_ids=inputs["mm_token_type_ids"],
+                **kwargs,
+            )
         hidden = out.last_hidden_state
         batch, width = hidden.shape[0], hidden.shape[-1]
         images_per_sample = len(image_embeds) // batch
@@ -239,4 +454,5 @@ class MantisBackbone(nn.Module):
             foresight_states=hidden[foresight_mask].view(batch, -1, width),
             action_states=hidden[action_mask].view(batch, -1, width),
             primary_grid=(rows, cols),
+            text_to_image_attention=probe.result if text_to_image_attention else None,
         )

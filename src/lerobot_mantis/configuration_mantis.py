@@ -14,9 +14,11 @@ from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
+from .training_stages import get_stage
+
 PAPER_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
 PAPER_SANA = "Efficient-Large-Model/Sana_600M_512px_diffusers"
-INFERENCE_MODES = ("chunk",)
+INFERENCE_MODES = ("chunk", "temporal_ensemble", "adaptive")
 DTYPES = ("float32", "bfloat16")
 
 
@@ -32,7 +34,16 @@ class MantisConfig(PreTrainedConfig):
     wrist_image_size: int = 256
     camera_dropout: float = 0.1  # each input camera is blanked with this probability in training
     use_state: bool = False  # the paper uses no robot state
+    # Execution of the predicted chunks (see temporal_ensemble.py): "chunk" queries every n_action_steps and runs the
+    # chunk open loop; "temporal_ensemble" queries every step and averages all predictions of a step with ACT's
+    # weights exp(-temporal_ensemble_coeff * i), i = 0 the oldest; "adaptive" is Mantis-ATE: it ensembles like
+    # "temporal_ensemble" but queries every step only while the moving patches overlap the instruction's target
+    # patches, and every n_action_steps otherwise.
     inference_mode: str = "chunk"
+    temporal_ensemble_coeff: float = 0.01
+    ate_target_fraction: float = 0.01  # top fraction of primary patches by instruction->image attention
+    ate_dynamic_fraction: float = 0.12  # fraction of primary patches least similar to the previous frame
+    ate_attention_layers: list[int] | None = None  # backbone decoder layers to average; None = all
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
@@ -72,6 +83,9 @@ class MantisConfig(PreTrainedConfig):
     vae_name: str | None = PAPER_SANA
     vae_config: dict | None = None
     dvf_num_inference_steps: int = 30
+    # lerobot-eval: also sample the DVF head at every query and write each episode's predicted future frames
+    # (pred_episode_<n>.mp4, one frame per query, `gap` steps ahead). Costs one DVF sampling per query.
+    save_predicted_video: bool = False
 
     # Action head (DiT-L).
     action_head_hidden_size: int = 1024
@@ -86,7 +100,18 @@ class MantisConfig(PreTrainedConfig):
     # Loss weights: loss = dvf_loss_weight * L_DVF + action_loss_weight * L_action (+ language_loss_weight * L_lang).
     dvf_loss_weight: float = 0.1
     action_loss_weight: float = 1.0
-    language_loss_weight: float = 0.0
+    # β; None = the stage's default (0.005 in stage3, 0 otherwise). Stays None in config.json, so a checkpoint
+    # continued in another stage gets that stage's default.
+    language_loss_weight: float | None = None
+
+    # Progressive training recipe (see training_stages.py): "stage1" (DVF only, multi-gap, backbone and action head
+    # frozen), "stage2" (+ action, backbone frozen), "stage3" (+ language, LLM trains), "finetune" (LLM trains).
+    training_stage: str = "finetune"
+    stage1_gaps: list[int] | None = None  # gaps drawn per sample in stage1; None = 1..max_gap
+    # Language supervision: conversations (LLaVA layout, see language_data.py) mixed into every training step.
+    language_data_path: str | None = None
+    language_batch_size: int | None = None  # conversations per step; None = one per robot sample (the paper)
+    language_max_tokens: int = 2048  # longer conversations are cut after this many tokens (images stay whole)
 
     # Precision of the backbone and heads' weights ("float32" or "bfloat16"); also drives Accelerate in training.
     dtype: str = "float32"
@@ -111,7 +136,27 @@ class MantisConfig(PreTrainedConfig):
                 "lower --policy.n_action_steps or raise --policy.chunk_size."
             )
         if self.inference_mode not in INFERENCE_MODES:
-            raise ValueError(f"inference_mode must be one of {INFERENCE_MODES}, got {self.inference_mode!r}.")
+            raise ValueError(
+                f"--policy.inference_mode must be one of {INFERENCE_MODES}, got {self.inference_mode!r}."
+            )
+        if not 0 < self.ate_target_fraction <= 1:
+            raise ValueError(
+                f"--policy.ate_target_fraction must lie in (0, 1], got {self.ate_target_fraction} "
+                "(the paper uses 0.01; at least one target patch is always kept)."
+            )
+        if not 0 <= self.ate_dynamic_fraction <= 1:
+            raise ValueError(
+                f"--policy.ate_dynamic_fraction must lie in [0, 1], got {self.ate_dynamic_fraction} (the paper uses 0.12)."
+            )
+        if self.ate_attention_layers is not None and (
+            not self.ate_attention_layers
+            or any(not isinstance(i, int) or i < 0 for i in self.ate_attention_layers)
+            or len(set(self.ate_attention_layers)) != len(self.ate_attention_layers)
+        ):
+            raise ValueError(
+                "--policy.ate_attention_layers must be a non-empty list of distinct backbone layer indices >= 0, "
+                f"or null for all layers; got {self.ate_attention_layers}."
+            )
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}.")
         if not 1 <= self.gap <= self.max_gap:
@@ -121,6 +166,53 @@ class MantisConfig(PreTrainedConfig):
             )
         if self.vlm_name is None and self.vlm_config is None:
             raise ValueError("Set either --policy.vlm_name (pretrained backbone) or --policy.vlm_config.")
+        self._validate_stage()
+
+    def _validate_stage(self) -> None:
+        stage = get_stage(self.training_stage)
+        if not stage.action_loss and not (self.use_dvf and self.dvf_loss_weight > 0):
+            raise ValueError(
+                f"--policy.training_stage={stage.name} trains only the DVF head: it needs --policy.use_dvf=true and "
+                f"--policy.dvf_loss_weight > 0 (got use_dvf={self.use_dvf}, dvf_loss_weight={self.dvf_loss_weight})."
+            )
+        if self.stage1_gaps is not None and (
+            not self.stage1_gaps
+            or len(set(self.stage1_gaps)) != len(self.stage1_gaps)
+            or not all(1 <= g <= self.max_gap for g in self.stage1_gaps)
+        ):
+            raise ValueError(
+                f"--policy.stage1_gaps must be distinct gaps in 1..max_gap ({self.max_gap}), got {self.stage1_gaps}."
+            )
+        if self.language_loss_weight is not None and self.language_loss_weight < 0:
+            raise ValueError(f"--policy.language_loss_weight must be >= 0, got {self.language_loss_weight}.")
+        if self.language_batch_size is not None and self.language_batch_size < 1:
+            raise ValueError(f"--policy.language_batch_size must be >= 1, got {self.language_batch_size}.")
+        if self.language_max_tokens < 1:
+            raise ValueError(f"--policy.language_max_tokens must be >= 1, got {self.language_max_tokens}.")
+        if self.language_weight > 0:
+            if not stage.train_llm:
+                raise ValueError(
+                    f"{stage.name} keeps the backbone frozen, so a language loss would train nothing: set "
+                    "--policy.language_loss_weight=0, or use it in stage3/finetune."
+                )
+            if self.language_data_path is None:
+                raise ValueError(
+                    f"{stage.name} uses the language loss (β={self.language_weight}) and needs conversations: set "
+                    "--policy.language_data_path (e.g. a scene-QA set from `mantis-scene-qa`), or turn it off with "
+                    "--policy.language_loss_weight=0."
+                )
+
+    @property
+    def language_weight(self) -> float:
+        """β in effect: `language_loss_weight`, or the training stage's default when that is None."""
+        if self.language_loss_weight is not None:
+            return self.language_loss_weight
+        return get_stage(self.training_stage).language_loss_weight
+
+    @property
+    def stage1_gap_values(self) -> list[int]:
+        """The gaps stage 1 draws from, ascending."""
+        return sorted(self.stage1_gaps) if self.stage1_gaps is not None else list(range(1, self.max_gap + 1))
 
     @property
     def gap(self) -> int:
@@ -129,8 +221,12 @@ class MantisConfig(PreTrainedConfig):
 
     @property
     def observation_delta_indices(self) -> list[int] | None:
-        # The current frame plus the future frame the DVF head predicts; only while training it.
-        return [0, self.gap] if self.use_dvf else None
+        # The current frame plus the future frame(s) the DVF head predicts; only while training it.
+        if not self.use_dvf:
+            return None
+        if get_stage(self.training_stage).multi_gap:
+            return [0, *self.stage1_gap_values]
+        return [0, self.gap]
 
     @property
     def action_delta_indices(self) -> list[int]:

@@ -3,7 +3,8 @@
 An expert reads the raw gymnasium-robotics observation dict (``observation``, ``achieved_goal``,
 ``desired_goal``) and returns a ``(4,)`` float32 action in ``[-1, 1]``: a Cartesian gripper displacement
 (1.0 = 5 cm per step) and a gripper command (+1 open, -1 close). The wrapped pixel env keeps this dict in
-``FetchPixelObservation.last_raw_observation``.
+``FetchPixelObservation.last_raw_observation``. On the multi-object tasks the experts take the instructed block
+and destination from the env's ground truth (``achieved_goal`` / ``desired_goal``), never from the text.
 """
 
 from collections.abc import Iterable
@@ -31,6 +32,15 @@ def _split(raw_observation: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return state[0:3], state[3:6], raw_observation["desired_goal"]
 
 
+def _split_instructed(raw_observation: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gripper position, instructed block and instructed destination from a multi-object observation dict."""
+    return (
+        raw_observation["observation"][0:3],
+        raw_observation["achieved_goal"],
+        raw_observation["desired_goal"],
+    )
+
+
 class ReachExpert:
     """Moves the gripper straight to the goal."""
 
@@ -54,13 +64,14 @@ class PushExpert:
     standoff = BLOCK_HALF_SIZE + 0.03  # gripper-to-block-centre distance when lined up behind the block
     push_depth = 0.08  # push target this far past the lined-up point: a steady push that slows near the goal
     goal_tolerance = 0.01  # stop pushing once the block is this close to the goal
+    split = staticmethod(_split)
 
     def reset(self) -> None:
         """Start a new episode in the approach phase."""
         self.phase = "approach"
 
     def __call__(self, raw_observation: dict) -> np.ndarray:
-        grip, block, goal = _split(raw_observation)
+        grip, block, goal = self.split(raw_observation)
         to_goal = goal[:2] - block[:2]
         distance_to_goal = np.linalg.norm(to_goal)
         direction = to_goal / max(distance_to_goal, 1e-6)
@@ -92,11 +103,18 @@ class PushExpert:
 
 
 class PickAndPlaceExpert:
-    """The classic baselines Fetch demo controller: approach above, descend open, grasp, carry to the goal."""
+    """The classic baselines Fetch demo controller: approach above, descend open, grasp, carry to the goal.
+
+    With a ``carry_height`` it lifts the block that high above the goal before moving sideways and lowers it
+    onto the goal from above, so that it passes over other blocks instead of dragging through them.
+    """
 
     approach_height = 0.03
     grasp_steps = 3  # steps with the gripper closing before lifting
     hold_distance = 0.02  # block further than this from the gripper while carrying counts as dropped
+    carry_height: float | None = None
+    over_goal = 0.02  # lateral distance from the goal under which the block is lowered
+    split = staticmethod(_split)
 
     def reset(self) -> None:
         """Start a new episode in the approach phase."""
@@ -104,7 +122,7 @@ class PickAndPlaceExpert:
         self.grasp_countdown = self.grasp_steps
 
     def __call__(self, raw_observation: dict) -> np.ndarray:
-        grip, block, goal = _split(raw_observation)
+        grip, block, goal = self.split(raw_observation)
         if self.phase == "carry" and np.linalg.norm(block - grip) > self.hold_distance:
             self.reset()
         if self.phase == "approach":
@@ -121,13 +139,37 @@ class PickAndPlaceExpert:
             if self.grasp_countdown <= 0:
                 self.phase = "carry"
             return _action(block - grip, CLOSED)
-        return _action(goal - block, CLOSED)
+        return _action(self._carry_target(block, goal) - block, CLOSED)
+
+    def _carry_target(self, block: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Where to move the grasped block next: the goal, or via the carry height when set."""
+        if self.carry_height is None or np.linalg.norm(goal[:2] - block[:2]) < self.over_goal:
+            return goal
+        cruise = goal[2] + self.carry_height
+        if block[2] < cruise - 0.02:
+            return np.array([block[0], block[1], cruise])  # straight up first
+        return np.array([goal[0], goal[1], cruise])
+
+
+class InstructedPushExpert(PushExpert):
+    """PushExpert for FetchPushMulti: pushes the instructed block (the env's ground truth) onto the target."""
+
+    split = staticmethod(_split_instructed)
+
+
+class InstructedPickAndPlaceExpert(PickAndPlaceExpert):
+    """PickAndPlaceExpert for FetchPickPlaceZones: carries the instructed block over the others to its zone."""
+
+    carry_height = 0.1  # the carried block's bottom clears the other blocks' tops by 5 cm
+    split = staticmethod(_split_instructed)
 
 
 EXPERTS = {
     "FetchReach-v4": ReachExpert,
     "FetchPush-v4": PushExpert,
     "FetchPickAndPlace-v4": PickAndPlaceExpert,
+    "FetchPushMulti-v0": InstructedPushExpert,
+    "FetchPickPlaceZones-v0": InstructedPickAndPlaceExpert,
 }
 
 

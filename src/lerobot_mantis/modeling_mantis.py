@@ -5,20 +5,46 @@ frame's DC-AE latent) and the [ACT] states (→ DiT action head, ε-prediction o
 Inference: only the backbone and the action head run; the DVF head, connector and VAE do no work.
 """
 
+import logging
 from collections import deque
 
+import draccus
 import torch
+from huggingface_hub import ModelCard
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
+from torchvision.transforms import InterpolationMode
 from torchvision.transforms.v2 import functional as TF  # noqa: N812
+from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
 
 from .action_head import DiTActionHead
 from .backbone import BackboneOutput, MantisBackbone
 from .configuration_mantis import MantisConfig
 from .dvf_head import DVFHead
+from .hub import mantis_model_card
+from .language_data import ConversationDataset
+from .temporal_ensemble import AdaptiveSchedule, TemporalEnsembler
+from .training_stages import apply_stage, get_stage, optimizer_param_groups
 
 ACTION_IS_PAD = f"{ACTION}_is_pad"
+logger = logging.getLogger(__name__)
+
+
+def _select_envs(batch: dict, envs: Tensor) -> dict:
+    """The observations of the envs where `envs` (B,) is True: per-env tensors and lists are indexed."""
+    if bool(envs.all()):
+        return batch
+    size, index = envs.shape[0], envs.nonzero().flatten().tolist()
+    selected = {}
+    for key, value in batch.items():
+        if isinstance(value, Tensor) and value.ndim > 0 and value.shape[0] == size:
+            selected[key] = value[envs.to(value.device)]
+        elif isinstance(value, list | tuple) and len(value) == size:
+            selected[key] = [value[i] for i in index]
+        else:
+            selected[key] = value
+    return selected
 
 
 class MantisPolicy(PreTrainedPolicy):
@@ -26,6 +52,22 @@ class MantisPolicy(PreTrainedPolicy):
 
     config_class = MantisConfig
     name = "mantis"
+    # FSDP wrap units (read by LeRobot > 0.6.1; for 0.6.1 + accelerate pass them as
+    # --fsdp_transformer_layer_cls_to_wrap): backbone decoder and ViT blocks, connector layers, Sana blocks and
+    # the DiT action head's blocks.
+    _fsdp_wrap_modules = [
+        "Qwen2_5_VLDecoderLayer",
+        "Qwen2_5_VLVisionBlock",
+        "ConnectorLayer",
+        "SanaTransformerBlock",
+        "TransformerEncoderLayer",
+    ]
+    # Entry points other than forward that run sharded modules.
+    _fsdp_forward_methods = ("select_action", "predict_action_chunk", "predict_future_latents")
+    # Read (and cleared) by lerobot-eval after every select_action when config.save_predicted_video is set.
+    last_predicted_latents: Tensor | None = None
+    # Model queries over all rollouts, counted per env: one batched query of n envs counts n.
+    total_inference_count: int = 0
 
     def __init__(self, config: MantisConfig, **kwargs):
         super().__init__(config)
@@ -68,14 +110,46 @@ class MantisPolicy(PreTrainedPolicy):
             condition_dropout=config.condition_dropout,
             state_dim=config.state_dim,
         )
+        self.stage = get_stage(config.training_stage)
+        self._row_freeze = apply_stage(self, self.stage, language=config.language_weight > 0)
+        self._language_data: ConversationDataset | None = None  # opened by the first step that needs it
         self.reset()
 
-    def get_optim_params(self) -> list[torch.nn.Parameter]:
-        return [p for p in self.parameters() if p.requires_grad]
+    def get_optim_params(self) -> list[dict]:
+        """The stage's trainable parameters as AdamW param groups; the token embedding has its own group, in which
+        frozen rows get neither gradient nor weight decay (see training_stages.py)."""
+        return optimizer_param_groups(self, self._row_freeze, self.config.optimizer_weight_decay)
 
     def reset(self) -> None:
-        """Clear the action queue; called by lerobot-eval at the start of every batched rollout."""
+        """Clear every env's queued and ensembled actions, ATE state and inference counts; called by lerobot-eval at
+        the start of every batched rollout, so it also logs the finished rollout's counts."""
+        finished = getattr(self, "_query_log", [])
+        if finished:
+            logger.info(
+                "Mantis %s: model queries per env in the last rollout (%d steps, envs keep stepping after their "
+                "episode ends): %s",
+                self.config.inference_mode,
+                len(finished),
+                self.inference_counts.tolist(),
+            )
+        self._query_log: list[Tensor] = []
         self._action_queue: deque[Tensor] = deque(maxlen=self.config.n_action_steps)
+        self._ensembler = TemporalEnsembler(self.config.temporal_ensemble_coeff, self.config.chunk_size)
+        self.ate_schedule = AdaptiveSchedule(
+            self.config.n_action_steps, self.config.ate_target_fraction, self.config.ate_dynamic_fraction
+        )
+
+    @property
+    def query_log(self) -> Tensor:
+        """(steps, B) bool: which envs queried the model at each step since the last reset."""
+        if not self._query_log:
+            return torch.zeros((0, 0), dtype=torch.bool)
+        return torch.stack(self._query_log)
+
+    @property
+    def inference_counts(self) -> Tensor:
+        """(B,) model queries of each env since the last reset (the current rollout)."""
+        return self.query_log.sum(0)
 
     # ----------------------------------------------------------------------------------------------- inputs
 
@@ -144,12 +218,12 @@ class MantisPolicy(PreTrainedPolicy):
         keep = torch.rand(images.shape[0], 1, 1, 1, device=images.device) >= self.config.camera_dropout
         return images * keep
 
-    def _encode(self, batch: dict) -> BackboneOutput:
+    def _encode(self, batch: dict, gap: int | list[int] | None = None, **backbone_kwargs) -> BackboneOutput:
         primary, wrist = self._camera_inputs(batch)
         tasks = batch["task"]
         tasks = [tasks] * primary.shape[0] if isinstance(tasks, str) else list(tasks)
-        inputs = self.backbone.pack(primary, wrist, tasks, gap=self.config.gap)
-        return self.backbone(inputs)
+        inputs = self.backbone.pack(primary, wrist, tasks, gap=self.config.gap if gap is None else gap)
+        return self.backbone(inputs, **backbone_kwargs)
 
     def _state(self, batch: dict) -> Tensor | None:
         if not self.config.use_state:
@@ -160,21 +234,69 @@ class MantisPolicy(PreTrainedPolicy):
     # ----------------------------------------------------------------------------------------------- training
 
     def forward(self, batch: dict) -> tuple[Tensor, dict]:
-        """Training loss: α·L_DVF + L_action, and its parts as floats for logging."""
-        self._validate_batch(batch, training=True)
-        encoded = self._encode(batch)
-        action_loss = self.action_head.loss(
-            encoded.action_states.float(), batch[ACTION], batch.get(ACTION_IS_PAD), state=self._state(batch)
-        )
-        loss = self.config.action_loss_weight * action_loss
-        parts = {"loss_action": action_loss.item()}
-        if self.dvf_head is not None and self.config.dvf_loss_weight > 0:
-            dvf_loss = self._dvf_loss(batch, encoded)
-            loss = loss + self.config.dvf_loss_weight * dvf_loss
-            parts["loss_dvf"] = dvf_loss.item()
-        return loss, parts
+        """Training loss of the stage, α·L_DVF + L_action + β·L_lang (the terms it uses), and its parts as floats.
 
-    def _dvf_loss(self, batch: dict, encoded: BackboneOutput) -> Tensor:
+        Stage 1 ignores the dataset's actions and predicts the frame of a gap drawn per sample. The language batch
+        is drawn here from `language_data_path`, since lerobot-train only iterates the robot dataset.
+        """
+        if self.stage.action_loss:
+            self._validate_batch(batch, training=True)
+        else:
+            self._validate_batch({k: v for k, v in batch.items() if not k.startswith(ACTION)}, training=False)
+        gaps, target_index = self._sample_gaps(batch) if self.stage.multi_gap else (None, None)
+        encoded = self._encode(batch, gap=gaps)
+        terms, parts = [], {}
+        if self.stage.action_loss:
+            action_loss = self.action_head.loss(
+                encoded.action_states.float(),
+                batch[ACTION],
+                batch.get(ACTION_IS_PAD),
+                state=self._state(batch),
+            )
+            terms.append(self.config.action_loss_weight * action_loss)
+            parts["loss_action"] = action_loss.item()
+        if self.dvf_head is not None and self.config.dvf_loss_weight > 0:
+            dvf_loss = self._dvf_loss(batch, encoded, target_index)
+            terms.append(self.config.dvf_loss_weight * dvf_loss)
+            parts["loss_dvf"] = dvf_loss.item()
+        if self.config.language_weight > 0:
+            size = self.config.language_batch_size or encoded.action_states.shape[0]
+            language_loss = self.backbone.language_loss(self._language_dataset().sample(size))
+            terms.append(self.config.language_weight * language_loss)
+            parts["loss_lang"] = language_loss.item()
+        return sum(terms), parts
+
+    def _language_dataset(self) -> ConversationDataset:
+        """The conversations of `language_data_path`, read once on first use."""
+        if self._language_data is None:
+            self._language_data = ConversationDataset(self.config.language_data_path)
+        return self._language_data
+
+    def _sample_gaps(self, batch: dict) -> tuple[list[int], Tensor]:
+        """Stage 1: a gap per sample, uniform over the gaps whose future frame is not episode padding, and the
+        index of that frame on the batch's time axis."""
+        gaps = self.config.stage1_gap_values
+        key = self.config.camera_keys[0]
+        frames = batch[key]
+        if frames.ndim != 5 or frames.shape[1] != len(gaps) + 1:
+            raise ValueError(
+                f"Stage 1 needs batch['{key}'] as (B, {len(gaps) + 1}, C, H, W), the current frame and one per gap "
+                f"{gaps}, as the dataset loads them with the policy's observation_delta_indices; got "
+                f"{tuple(frames.shape)}."
+            )
+        pad = batch.get(f"{key}_is_pad")
+        valid = (
+            ~pad[:, 1:].bool()
+            if pad is not None
+            else torch.ones(frames.shape[0], len(gaps), dtype=torch.bool, device=frames.device)
+        )
+        # At an episode's last frame every future frame is padding: any gap, and the DVF loss masks it.
+        weights = torch.where(valid.any(1, keepdim=True), valid, True).float()
+        choice = torch.multinomial(weights, 1).squeeze(1)
+        return [gaps[i] for i in choice.tolist()], choice + 1
+
+    def _dvf_loss(self, batch: dict, encoded: BackboneOutput, target_index: Tensor | None = None) -> Tensor:
+        """L_DVF on the future frame at `target_index` (B,) of the time axis; index 1 when None."""
         primary_key = self.config.camera_keys[0]
         frames = batch[primary_key]
         if frames.ndim != 5 or frames.shape[1] < 2:
@@ -182,13 +304,15 @@ class MantisPolicy(PreTrainedPolicy):
                 f"The DVF loss needs the future frame: batch['{primary_key}'] must be (B, T>=2, C, H, W) as "
                 "produced by the dataset with the policy's observation_delta_indices."
             )
+        rows = torch.arange(frames.shape[0], device=frames.device)
+        index = torch.ones_like(rows) if target_index is None else target_index.to(frames.device)
         pad = batch.get(f"{primary_key}_is_pad")
-        target_latents = self.dvf_head.encode_target(frames[:, 1])
+        target_latents = self.dvf_head.encode_target(frames[rows, index])
         return self.dvf_head.loss(
             encoded.visual_tokens.float(),
             encoded.foresight_states.float(),
             target_latents,
-            target_is_pad=pad[:, 1] if pad is not None else None,
+            target_is_pad=pad[rows, index.to(pad.device)] if pad is not None else None,
         )
 
     # ----------------------------------------------------------------------------------------------- inference
@@ -196,17 +320,157 @@ class MantisPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict, generator: torch.Generator | None = None) -> Tensor:
         """(B, chunk_size, action_dim) normalised actions; runs only the backbone and the action head."""
+        return self._query(batch, generator)[0]
+
+    def _query(
+        self,
+        batch: dict,
+        generator: torch.Generator | None = None,
+        attention: bool = False,
+        envs: Tensor | None = None,
+    ) -> tuple[Tensor, Tensor | None]:
+        """One model query: the action chunk and, with `attention`, the (B, Np) instruction -> primary-image
+        attention that ATE's target patches come from. `envs` (B,) bool says which envs `batch` holds (None = all),
+        for the predicted-video latents."""
         self.eval()
         self._validate_batch(batch, training=False)
-        encoded = self._encode(batch)
-        return self.action_head.sample(
+        encoded = self._encode(batch, text_to_image_attention=attention)
+        self.record_predicted_latents(encoded, envs)
+        chunk = self.action_head.sample(
             encoded.action_states.float(), state=self._state(batch), generator=generator
         )
+        return chunk, encoded.text_to_image_attention
+
+    def _token_frames(self, batch: dict) -> tuple[Tensor, tuple[int, int]]:
+        """The (inference) primary images resized exactly as the backbone's image processor does, and their token
+        grid."""
+        primary = self._resize(batch[self.config.camera_keys[0]], self.config.primary_image_size)
+        processor = self.backbone.processor.image_processor
+        factor = processor.patch_size * processor.merge_size
+        height, width = smart_resize(
+            primary.shape[-2],
+            primary.shape[-1],
+            factor=factor,
+            min_pixels=processor.size["shortest_edge"],
+            max_pixels=processor.size["longest_edge"],
+        )
+        if (height, width) != tuple(primary.shape[-2:]):
+            primary = TF.resize(
+                primary, [height, width], interpolation=InterpolationMode.BICUBIC, antialias=True
+            )
+        return primary, (height // factor, width // factor)
 
     @torch.no_grad()
     def select_action(self, batch: dict, generator: torch.Generator | None = None) -> Tensor:
-        """Next (B, action_dim) action, querying the model every `n_action_steps` steps."""
-        if not self._action_queue:
-            chunk = self.predict_action_chunk(batch, generator=generator)[:, : self.config.n_action_steps]
-            self._action_queue.extend(chunk.transpose(0, 1))
-        return self._action_queue.popleft().float()
+        """Next (B, action_dim) action, querying the model as `inference_mode` says (see temporal_ensemble.py).
+
+        In "temporal_ensemble" every env queries every step. In "adaptive" each env follows its own schedule and
+        only the envs that are due are run through the model (a sub-batch), so each env's count is its own.
+        """
+        self.eval()
+        mode = self.config.inference_mode
+        if mode == "chunk":
+            queried = not self._action_queue
+            if queried:
+                chunk = self.predict_action_chunk(batch, generator=generator)[:, : self.config.n_action_steps]
+                self._action_queue.extend(chunk.transpose(0, 1))
+            action = self._action_queue.popleft().float()
+            self._count_queries(torch.full((action.shape[0],), queried))
+            return action
+        if mode == "adaptive":
+            frames, grid = self._token_frames(batch)
+            due = self.ate_schedule.due(frames, grid)
+        else:
+            primary = batch[self.config.camera_keys[0]]
+            due = torch.ones(primary.shape[0], dtype=torch.bool, device=primary.device)
+        if due.any():
+            chunk, attention = self._query(
+                _select_envs(batch, due), generator, attention=mode == "adaptive", envs=due
+            )
+            self._ensembler.add(chunk, due)
+            if attention is not None:
+                self.ate_schedule.record(due, attention)
+        self._count_queries(due)
+        return self._ensembler.pop().float()
+
+    def _count_queries(self, envs: Tensor) -> None:
+        envs = envs.cpu()
+        self._query_log.append(envs)
+        self.total_inference_count += int(envs.sum())
+
+    # ----------------------------------------------------------------------------------------------- foresight
+
+    def _sample_future_latents(
+        self, encoded: BackboneOutput, num_inference_steps: int | None, generator: torch.Generator | None
+    ) -> Tensor:
+        if self.dvf_head is None:
+            raise ValueError("This policy has no DVF head (--policy.use_dvf=false): it predicts no frames.")
+        return self.dvf_head.sample(
+            encoded.visual_tokens.float(),
+            encoded.foresight_states.float(),
+            num_inference_steps=num_inference_steps or self.config.dvf_num_inference_steps,
+            generator=generator,
+        )
+
+    @torch.no_grad()
+    def predict_future_latents(
+        self, batch: dict, num_inference_steps: int | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """(B, C, h, w) DC-AE latents of the primary frame `gap` steps after each observation, sampled from the DVF
+        head (`dvf_num_inference_steps` DPM-Solver steps by default). Training-style (B, T, ...) images use frame 0."""
+        self.eval()
+        self._validate_batch(batch, training=False)
+        return self._sample_future_latents(self._encode(batch), num_inference_steps, generator)
+
+    @torch.no_grad()
+    def predict_future_frames(
+        self, batch: dict, num_inference_steps: int | None = None, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """(B, 3, dvf_image_size, dvf_image_size) predicted future primary frames in [0, 1]."""
+        return self.dvf_head.decode(self.predict_future_latents(batch, num_inference_steps, generator))
+
+    @torch.no_grad()
+    def record_predicted_latents(self, encoded: BackboneOutput, envs: Tensor | None = None) -> None:
+        """At a model query, sample the future-frame latents for lerobot-eval's predicted-video hook (only with
+        `save_predicted_video`). `encoded` covers the queried envs, `envs` is their (B,) bool mask (None = all);
+        the other envs keep their last prediction, so `last_predicted_latents` is always (B, C, 1, h, w)."""
+        if not self.config.save_predicted_video:
+            return
+        latents = self._sample_future_latents(encoded, None, None).cpu()
+        if envs is None:
+            self._foresight_latents = latents
+        else:
+            envs = envs.cpu()
+            previous = getattr(self, "_foresight_latents", None)
+            if previous is None or previous.shape[0] != envs.shape[0]:
+                previous = latents.new_zeros((envs.shape[0], *latents.shape[1:]))
+            previous[envs] = latents
+            self._foresight_latents = previous
+        self.last_predicted_latents = self._foresight_latents[:, :, None].clone()
+
+    @torch.no_grad()
+    def decode_predicted_latents(self, latents: Tensor) -> Tensor:
+        """lerobot-eval's decoder: (B, C, T, h, w) latents collected over a rollout -> (T, H, W, 3) uint8 frames of
+        the first env."""
+        frames = self.dvf_head.decode(latents[0].transpose(0, 1).to(self.dvf_head.vae.device))
+        return (frames * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu()
+
+    # ----------------------------------------------------------------------------------------------- hub
+
+    def generate_model_card(
+        self,
+        dataset_repo_id: str,
+        model_type: str,
+        license: str | None,
+        tags: list[str] | None,
+        cfg=None,
+        dataset_meta=None,
+        metrics: dict | None = None,
+    ) -> ModelCard:
+        """The Mantis model card (architecture, training stage, dataset, metrics, how to evaluate) that
+        push_model_to_hub writes as README.md, instead of LeRobot's generic one.
+
+        It is not sent to `ModelCard.validate()`, which posts to huggingface.co whatever HF_ENDPOINT says; the
+        upload validates the README's metadata against the configured endpoint anyway."""
+        train = draccus.encode(cfg) if cfg is not None else None
+        return mantis_model_card(self, dataset_repo_id, license, tags, train, dataset_meta, metrics)

@@ -4,7 +4,8 @@
 ``seed .. seed+episodes-1`` and keeps the successful episodes (all of them with ``--keep-failures``). The
 dataset uses the keys the ``fetch`` env gives a policy at evaluation time: ``observation.images.front``,
 ``observation.images.wrist``, ``observation.state`` and ``action``, at 25 fps, with the episode's
-instruction as the per-frame ``task``.
+instruction as the per-frame ``task``. The multi-object tasks record their ``id`` instructions only: their
+``paraphrase`` and ``reasoning`` sets are out-of-distribution evaluation sets and are refused.
 
 Interrupt safety: the dataset is written into a hidden staging folder next to ``root`` and renamed to
 ``root`` only once finalized, so ``root`` never holds a half-written dataset. On Ctrl-C (KeyboardInterrupt)
@@ -29,8 +30,14 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 from tqdm import tqdm
 
-from lerobot_mantis.envs.fetch import FetchEnv, FetchPixelObservation, check_task, make_fetch_env
-from lerobot_mantis.envs.instructions import INSTRUCTION_SETS, check_instruction_set
+from lerobot_mantis.envs.fetch import (
+    MULTI_OBJECT_TASKS,
+    FetchEnv,
+    FetchPixelObservation,
+    check_task,
+    make_fetch_env,
+)
+from lerobot_mantis.envs.instructions import ALL_INSTRUCTION_SETS, check_instruction_set
 from lerobot_mantis.experts import make_expert
 
 IMAGE_WRITER_THREADS = 2  # PNG encoding off the simulation thread
@@ -135,7 +142,12 @@ def record_dataset(
     """
     root = Path(root)
     check_task(task)
-    check_instruction_set(instruction_set)
+    check_instruction_set(instruction_set, task)
+    if task in MULTI_OBJECT_TASKS and instruction_set != "id":
+        raise ValueError(
+            f"{task} records its 'id' instructions only: {instruction_set!r} is an out-of-distribution "
+            "evaluation set (use it with lerobot-eval --env.instruction_set)."
+        )
     if episodes <= 0:
         raise ValueError(f"episodes must be a positive number of episodes to run, got {episodes}.")
     if root.exists():
@@ -213,7 +225,12 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--front-size", type=int, default=128, help="front camera side in px")
     parser.add_argument("--wrist-size", type=int, default=64, help="wrist camera side in px")
     parser.add_argument("--episode-length", type=int, default=50, help="steps per episode")
-    parser.add_argument("--instruction-set", default="id", choices=INSTRUCTION_SETS, help="paraphrase set")
+    parser.add_argument(
+        "--instruction-set",
+        default="id",
+        choices=ALL_INSTRUCTION_SETS,
+        help="paraphrase set (multi-object tasks: id only)",
+    )
     parser.add_argument("--repo-id", default=None, help="dataset repo id (default: local/<root name>)")
     parser.add_argument("--keep-failures", action="store_true", help="also keep unsuccessful episodes")
     return parser.parse_args(argv)

@@ -1,6 +1,7 @@
-"""LeRobot env plugins of lerobot_mantis: importing this registers `--env.type=fetch`."""
+"""LeRobot env plugins of lerobot_mantis: importing this registers `--env.type=fetch` and the multi-object ids."""
 
 from lerobot_mantis.envs.fetch import (
+    MULTI_OBJECT_TASKS,
     STATE_DIMS,
     SUPPORTED_TASKS,
     FetchEnv,
@@ -13,6 +14,7 @@ from lerobot_mantis.envs.instructions import INSTRUCTION_SETS, INSTRUCTIONS, ins
 __all__ = [
     "INSTRUCTIONS",
     "INSTRUCTION_SETS",
+    "MULTI_OBJECT_TASKS",
     "STATE_DIMS",
     "SUPPORTED_TASKS",
     "FetchEnv",

@@ -5,6 +5,10 @@ Observations follow what `lerobot.envs.utils.preprocess_observation` expects:
 ``observation.images.front``, ``observation.images.wrist`` and ``observation.state``. ``agent_pos`` is
 the Fetch ``observation`` vector followed by the ``desired_goal``. Each episode carries a natural-language
 ``task_description`` picked from its reset seed (see `lerobot_mantis.envs.instructions`).
+
+The multi-object tasks (`MULTI_OBJECT_TASKS`, `lerobot_mantis.envs.fetch_multi`) word their instruction from
+the scene they lay out, and their ``agent_pos`` is the Fetch ``observation`` vector alone (every block and
+destination in a fixed order): the desired goal would give away the instructed destination.
 """
 
 import os
@@ -24,9 +28,25 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 from lerobot_mantis.envs.instructions import check_instruction_set, instruction_for
 
 HIDDEN_GEOM_GROUP = 3  # MuJoCo renders geom groups 0-2 by default
-# Length of `agent_pos` per task: the Fetch "observation" vector plus the 3-D desired goal.
-STATE_DIMS = {"FetchReach-v4": 10 + 3, "FetchPush-v4": 25 + 3, "FetchPickAndPlace-v4": 25 + 3}
-SUPPORTED_TASKS = tuple(STATE_DIMS)
+# Language-conditioned multi-object tasks, registered by entry point so that gymnasium-robotics (and with it
+# mujoco) is only imported when one is made.
+MULTI_OBJECT_ENTRY_POINTS = {
+    "FetchPushMulti-v0": "lerobot_mantis.envs.fetch_multi:FetchPushMultiEnv",
+    "FetchPickPlaceZones-v0": "lerobot_mantis.envs.fetch_multi:FetchPickPlaceZonesEnv",
+}
+for _task, _entry_point in MULTI_OBJECT_ENTRY_POINTS.items():
+    gym.register(_task, entry_point=_entry_point, max_episode_steps=50)
+MULTI_OBJECT_TASKS = tuple(MULTI_OBJECT_ENTRY_POINTS)
+# Length of `agent_pos` per task: the Fetch "observation" vector plus the 3-D desired goal; for the multi-object
+# tasks gripper (10) + 3 blocks (15 each) + destinations (3 each).
+STATE_DIMS = {
+    "FetchReach-v4": 10 + 3,
+    "FetchPush-v4": 25 + 3,
+    "FetchPickAndPlace-v4": 25 + 3,
+    "FetchPushMulti-v0": 10 + 3 * 15 + 3,
+    "FetchPickPlaceZones-v0": 10 + 3 * 15 + 2 * 3,
+}
+SUPPORTED_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchPickAndPlace-v4")  # the single-object tasks
 # Closer than gymnasium-robotics' default view, so that the 5 cm block stays visible at 128 px, while still
 # framing the whole object and goal range (targets up to 45 cm in the air included).
 FRONT_CAMERA_CONFIG = {
@@ -44,9 +64,9 @@ WRIST_LOOKAT_OFFSET = np.array([0.05, 0.0, -0.05])  # from the grip point, below
 
 def check_task(task: str) -> None:
     """Raise a ValueError naming the valid tasks if `task` is not a supported Fetch id."""
-    if task not in SUPPORTED_TASKS:
+    if task not in STATE_DIMS:
         raise ValueError(
-            f"Unsupported Fetch task {task!r}. Valid tasks: {', '.join(SUPPORTED_TASKS)} "
+            f"Unsupported Fetch task {task!r}. Valid tasks: {', '.join(STATE_DIMS)} "
             "(FetchSlide-v4 is not supported: no scripted expert solves it)."
         )
 
@@ -63,7 +83,9 @@ class FetchPixelObservation(gym.ObservationWrapper):
         super().__init__(env)
         self.task = env.spec.id
         self.instruction_set = instruction_set
-        self.task_description = instruction_for(self.task, 0, instruction_set)
+        self.multi_object = self.task in MULTI_OBJECT_TASKS
+        # A multi-object env words its instruction at reset, from the scene it lays out.
+        self.task_description = "" if self.multi_object else instruction_for(self.task, 0, instruction_set)
         self.last_raw_observation: dict | None = None
         self.wrist_size = wrist_size
         self._wrist_renderer = None
@@ -77,9 +99,9 @@ class FetchPixelObservation(gym.ObservationWrapper):
         # images and would show the controller's target rather than the robot.
         model.geom_group[model.geom_bodyid == model.body("robot0:mocap").id] = HIDDEN_GEOM_GROUP
         front_shape = (env.unwrapped.height, env.unwrapped.width, 3)
-        state_dim = (
-            env.observation_space["observation"].shape[0] + env.observation_space["desired_goal"].shape[0]
-        )
+        state_dim = env.observation_space["observation"].shape[0]
+        if not self.multi_object:
+            state_dim += env.observation_space["desired_goal"].shape[0]
         self.observation_space = gym.spaces.Dict(
             {
                 "pixels": gym.spaces.Dict(
@@ -95,14 +117,22 @@ class FetchPixelObservation(gym.ObservationWrapper):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Reset the episode and pick its instruction from `seed` (or from the env's RNG when unseeded)."""
         observation, info = super().reset(seed=seed, options=options)
-        episode_seed = seed if seed is not None else int(self.np_random.integers(2**31))
-        self.task_description = instruction_for(self.task, episode_seed, self.instruction_set)
+        if self.multi_object:
+            self.task_description = self.env.unwrapped.instruction.text
+        else:
+            episode_seed = seed if seed is not None else int(self.np_random.integers(2**31))
+            self.task_description = instruction_for(self.task, episode_seed, self.instruction_set)
         return observation, info
 
     def observation(self, observation: dict) -> dict:
         """Render both cameras and build the flat state for the current simulator state."""
         self.last_raw_observation = observation
-        state = np.concatenate([observation["observation"], observation["desired_goal"]]).astype(np.float32)
+        parts = (
+            [observation["observation"]]
+            if self.multi_object
+            else [observation["observation"], observation["desired_goal"]]
+        )
+        state = np.concatenate(parts).astype(np.float32)
         return {"pixels": {"front": self.render(), "wrist": self._render_wrist()}, "agent_pos": state}
 
     def render(self) -> np.ndarray:
@@ -141,6 +171,9 @@ def make_fetch_env(
     import gymnasium_robotics  # noqa: F401  (registers the Fetch ids in this process)
 
     check_task(task)
+    check_instruction_set(instruction_set, task)
+    # Multi-object envs choose their instruction themselves; single-object ones get it from the wrapper.
+    multi_object_kwargs = {"instruction_set": instruction_set} if task in MULTI_OBJECT_TASKS else {}
     env = gym.make(
         task,
         render_mode="rgb_array",
@@ -149,6 +182,7 @@ def make_fetch_env(
         max_episode_steps=episode_length,
         default_camera_config=FRONT_CAMERA_CONFIG,
         disable_env_checker=True,
+        **multi_object_kwargs,
     )
     return FetchPixelObservation(env, wrist_size=wrist_size, instruction_set=instruction_set)
 
@@ -163,11 +197,13 @@ class FetchEnv(EnvConfig):
     episode_length: int = 50
     front_size: int = 128
     wrist_size: int = 64
-    instruction_set: str = "id"  # "id" (training paraphrases) or "heldout" (unseen paraphrases)
+    # Single-object tasks: "id" (training paraphrases) or "heldout" (unseen paraphrases). Multi-object tasks: "id",
+    # "paraphrase" (unseen wordings) or "reasoning" (references needing knowledge or inference).
+    instruction_set: str = "id"
 
     def __post_init__(self):
         check_task(self.task)
-        check_instruction_set(self.instruction_set)
+        check_instruction_set(self.instruction_set, self.task)
         for name in ("front_size", "wrist_size", "episode_length"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}.")

@@ -1,0 +1,106 @@
+"""Overhead of ATE's patch selection relative to one model query, on the tiny preset (CPU).
+
+ATE adds two costs to a step: the instruction -> primary-image attention probe inside each query (target patches)
+and, at every step, resizing the primary frame to the token grid, the dynamic patches against the previous frame,
+the overlap test and the top-k targets (`AdaptiveSchedule.due` + `record`). The probe is measured as the paired
+difference between backbone passes with and without it. For reference it also times the official route: eager
+attention in every layer with `output_attentions=True`.
+
+The variants run interleaved and are timed in process CPU time, so load from other processes on a shared machine
+skews them alike; medians over the repetitions.
+
+    python benchmarks/ate_overhead.py [--batch-size 1] [--reps 50] [--threads 1]
+"""
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from policy_fixtures import inference_batch, tiny_config  # noqa: E402
+
+from lerobot_mantis.modeling_mantis import MantisPolicy  # noqa: E402
+
+
+def cpu_ms(fn) -> float:
+    start = time.process_time()
+    fn()
+    return 1e3 * (time.process_time() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--reps", type=int, default=50)
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    policy = MantisPolicy(tiny_config(inference_mode="adaptive")).eval()
+    backbone = policy.backbone
+    batch = inference_batch(batch_size=args.batch_size)
+    moved = dict(batch, **{k: v.flip(-1) for k, v in batch.items() if k.startswith("observation.images")})
+    primary, wrist = policy._camera_inputs(batch)
+    inputs = backbone.pack(primary, wrist, batch["task"], gap=policy.config.gap)
+    schedule = policy.ate_schedule
+    everyone = torch.ones(args.batch_size, dtype=torch.bool)
+
+    def patch_selection():
+        frames, grid = policy._token_frames(moved)
+        schedule.due(frames, grid)
+        schedule.record(everyone, attention)
+
+    def eager_backbone():
+        backbone.vlm.set_attn_implementation("eager")
+        try:
+            backbone(inputs, output_attentions=True)
+        finally:
+            backbone.vlm.set_attn_implementation("sdpa")
+
+    fns = {
+        "query": lambda: policy._query(batch),
+        "backbone": lambda: backbone(inputs),
+        "probed": lambda: backbone(inputs, text_to_image_attention=True),
+        "eager": eager_backbone,
+        "select": patch_selection,
+    }
+    with torch.no_grad():
+        attention = policy._query(batch, attention=True)[1]
+        frames, grid = policy._token_frames(batch)
+        schedule.due(frames, grid)
+        schedule.record(everyone, attention)
+        for fn in fns.values():  # warm-up
+            fn()
+        timings = {name: [] for name in fns}
+        for _ in range(args.reps):
+            for name, fn in fns.items():
+                timings[name].append(cpu_ms(fn))
+    ms = {name: statistics.median(values) for name, values in timings.items()}
+    probe = statistics.median(p - b for p, b in zip(timings["probed"], timings["backbone"], strict=True))
+    eager = statistics.median(e - b for e, b in zip(timings["eager"], timings["backbone"], strict=True))
+    layers = len(backbone._attention_modules())
+    total = probe + ms["select"]
+
+    def share(value: float) -> str:
+        return f"{value:7.2f} ms = {100 * value / ms['query']:5.1f}% of a query"
+
+    print(
+        f"tiny preset, batch {args.batch_size}, {torch.get_num_threads()} torch thread(s), "
+        f"{args.reps} reps, CPU time"
+    )
+    print(f"  one query (backbone {ms['backbone']:.1f} ms + DiT sampling)   {ms['query']:7.2f} ms")
+    print(f"  attention probe, {layers} layers (per query)          {share(probe)}")
+    print(f"  patch selection (per step)                        {share(ms['select'])}")
+    print(f"  ATE overhead of a querying step                   {share(total)}")
+    print(f"  official route, eager attention + weights (extra) {share(eager)}")
+
+
+if __name__ == "__main__":
+    main()

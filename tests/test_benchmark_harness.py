@@ -1,0 +1,227 @@
+"""benchmarks/harness.py: resumable cells, the tables built from the cell JSONs, and the CLI runs it plans."""
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import harness  # noqa: E402
+from harness import BUDGETS, Cell, Harness, Run  # noqa: E402
+
+SMOKE = BUDGETS["smoke"]
+TRAIN_LOG = """\
+INFO 2026-12-12 13:02:50 ot_train.py:447 num_learnable_params=9435300 (9M)
+INFO 2026-12-12 13:02:50 ot_train.py:448 num_total_params=10972120 (11M)
+Training:  10%|#         | 1/10 [00:01<00:09]INFO 2026-12-12 13:02:53 ot_train.py:641 step:2 smpl:8 ep:0 epch:0.06 \
+loss:1.500 grdn:1.874 lr:2.5e-04 updt_s:0.900 data_s:0.100 smp/s:18 loss_action:0.952
+INFO 2026-12-12 13:02:54 ot_train.py:641 step:1K smpl:8K ep:3 epch:0.12 loss:0.500 grdn:1.1 lr:3.0e-04 \
+updt_s:0.300 data_s:0.100 smp/s:20 loss_action:0.400
+"""
+
+
+def no_bin_harness(tmp_path: Path, budget=SMOKE) -> Harness:
+    """A harness whose lerobot-train / lerobot-eval do not exist: any attempt to compute fails loudly."""
+    return Harness(tmp_path / "out", budget, bin_dir=tmp_path / "no-bin")
+
+
+def write_eval_info(eval_dir: Path, pc_success: float, n_episodes: int, counts: dict | None = None) -> Path:
+    """An evaluation folder in lerobot-eval's layout (eval_info.json), with the ATE counts file if given."""
+    eval_dir.mkdir(parents=True)
+    overall = {
+        "avg_sum_reward": -10.0,
+        "avg_max_reward": 0.0,
+        "pc_success": pc_success,
+        "eval_s": 3.0,
+        "eval_ep_s": 1.5,
+        "n_episodes": n_episodes,
+        "video_paths": [],
+    }
+    (eval_dir / "eval_info.json").write_text(
+        json.dumps({"per_task": [], "per_group": {}, "overall": overall})
+    )
+    if counts is not None:
+        (eval_dir / "inference_counts.json").write_text(json.dumps({"overall": counts}))
+    return eval_dir
+
+
+def store_cell(tmp_path: Path, out: Harness, cell: Cell, successes: list[float], counts: dict | None = None):
+    """Write the cell's result JSON as run_cell does, from lerobot-style eval outputs (one per checkpoint)."""
+    log = tmp_path / f"{cell.id}.log"
+    log.write_text(TRAIN_LOG)
+    train = {"wall_s": 12.0, "steps": SMOKE.steps, **harness.summarize_train_log(log)}
+    steps = [SMOKE.steps * (i + 1) // len(successes) for i in range(len(successes))]
+    evaluations = [
+        {
+            "step": step,
+            "wall_s": 2.0,
+            **harness.read_eval(write_eval_info(tmp_path / cell.suite / f"{cell.id}-{step}", s, 10, counts)),
+        }
+        for step, s in zip(steps, successes, strict=True)
+    ]
+    result = harness.cell_result(cell, SMOKE, {"expert_success_rate": 1.0}, train, evaluations, cell_s=30.0)
+    harness.write_json(out.cell_path(cell), result)
+    return json.loads(out.cell_path(cell).read_text())
+
+
+def test_finished_cell_is_not_recomputed(tmp_path):
+    out = no_bin_harness(tmp_path)
+    cell = Cell("main", Run("act", "FetchPush-v4", 0), convergence=True)
+    stored = store_cell(tmp_path, out, cell, [20.0, 40.0])
+    mtime = out.cell_path(cell).stat().st_mtime_ns
+    assert out.run_cell(cell) == stored
+    assert out.cell_path(cell).stat().st_mtime_ns == mtime
+    assert not (out.output / "datasets").exists() and not (out.output / "runs").exists()
+
+
+def test_unfinished_cell_is_computed(tmp_path):
+    out = no_bin_harness(tmp_path)
+    cell = Cell("main", Run("act", "FetchPush-v4", 0), convergence=True)
+    (out.dataset_root("FetchPush-v4") / "meta").mkdir(
+        parents=True
+    )  # a recorded dataset, so it goes on to train
+    with pytest.raises(FileNotFoundError, match="lerobot-train"):
+        out.run_cell(cell)
+    assert (out.run_dir(cell.run) / "train.log").exists()
+    assert not out.cell_path(cell).exists()
+
+
+def test_finished_training_and_evaluation_are_reused(tmp_path):
+    out = no_bin_harness(tmp_path)
+    run = Run("mantis", "FetchPush-v4", 0)
+    cell = Cell("ablation", run)
+    harness.write_json(out.run_dir(run) / "train.json", {"wall_s": 5.0, "step_s": 0.5, "loss_curve": []})
+    eval_dir = out.run_dir(run) / "eval" / cell.eval_name / f"step{SMOKE.steps:06d}"
+    summary = {"step": SMOKE.steps, "wall_s": 1.0, **harness.read_eval(write_eval_info(eval_dir, 50.0, 2))}
+    harness.write_json(eval_dir.with_suffix(".json"), summary)
+    (out.dataset_root("FetchPush-v4") / "meta").mkdir(parents=True)
+    result = out.run_cell(cell)
+    assert result["success"] == 50.0 and result["n_episodes"] == 2
+    assert result["wall_s"]["train"] == 5.0 and result["wall_s"]["eval"] == 1.0
+
+
+def test_tables_are_built_from_the_cell_jsons(tmp_path):
+    out = no_bin_harness(tmp_path)
+    for seed, successes in ((0, [0.0, 40.0]), (1, [20.0, 60.0])):
+        store_cell(
+            tmp_path, out, Cell("main", Run("mantis", "FetchPush-v4", seed), convergence=True), successes
+        )
+    store_cell(tmp_path, out, Cell("main", Run("act", "FetchPush-v4", 0), convergence=True), [10.0, 30.0])
+    for variant, success in (("vanilla", 50.0), ("no_dvf", 20.0)):
+        store_cell(tmp_path, out, Cell("ablation", Run("mantis", "FetchPush-v4", 0, variant)), [success])
+    counts = {"mean_inferences_per_episode": 12.5, "inferences_per_step": 0.25}
+    store_cell(tmp_path, out, Cell("inference", Run("mantis", "FetchPush-v4", 0), "adaptive"), [70.0], counts)
+    store_cell(tmp_path, out, Cell("inference", Run("mantis", "FetchPush-v4", 0), "chunk"), [60.0])
+
+    report = harness.build_report(out.output)
+    mantis = next(r for r in report["main"] if r["policy"] == "mantis")
+    assert mantis["success"] == 50.0 and mantis["success_std"] == pytest.approx(14.142, abs=1e-3)
+    assert mantis["seeds"] == [0, 1] and mantis["n_episodes"] == 20
+    assert mantis["convergence"] == [{"step": 5, "success": 10.0}, {"step": 10, "success": 50.0}]
+    assert mantis["train_step_s"] == pytest.approx(0.4)  # the second log window; the first is warm-up
+    adaptive = next(r for r in report["inference"] if r["inference_mode"] == "adaptive")
+    assert adaptive["inferences_per_episode"] == 12.5
+    assert (
+        next(r for r in report["inference"] if r["inference_mode"] == "chunk")["inferences_per_episode"]
+        is None
+    )
+
+    markdown, plots = harness.write_report(out.output)
+    assert "| FetchPush-v4 | 50.0 ± 14.1 | 30.0 |" in markdown
+    assert "| FetchPush-v4 | 0.400 (11.0 M) | 0.400 (11.0 M) |" in markdown
+    assert "| FetchPush-v4 | no_dvf | 20.0 | 1 |" in markdown
+    assert "| FetchPush-v4 | adaptive | 70.0 | 12.5 | 0.250 |" in markdown
+    assert "| FetchPush-v4 | chunk | 60.0 | – | – |" in markdown
+    assert {p.name for p in plots} == {
+        "success_per_task.png",
+        "convergence.png",
+        "loss_curves.png",
+        "ablation.png",
+        "inference.png",
+    }
+    assert all(p.read_bytes().startswith(b"\x89PNG") for p in plots)
+    assert json.loads((out.output / "results.json").read_text())["main"][0]["task"] == "FetchPush-v4"
+
+
+def test_every_policy_trains_on_the_same_data_steps_and_seed(tmp_path):
+    budget = BUDGETS["quick"]
+    root = tmp_path / "datasets" / "FetchPush-v4"
+    shared = {
+        f"--dataset.root={root}",
+        f"--steps={budget.steps}",
+        f"--batch_size={budget.batch_size}",
+        "--seed=2",
+    }
+    for policy in harness.POLICIES:
+        args = harness.train_args(policy, "benchmark", "vanilla", root, tmp_path / policy, budget, seed=2)
+        assert shared <= set(args)
+        if policy != "mantis":
+            assert "--policy.pretrained_backbone_weights=null" in args  # offline: no ImageNet download
+    flawed = harness.train_args("mantis", "benchmark", "flawed_dvf", root, tmp_path / "f", budget, seed=2)
+    assert "--policy.dvf_residual=false" in flawed
+    lu = harness.train_args(
+        "mantis", "benchmark", "lu", root, tmp_path / "l", budget, 2, tmp_path / "qa.json"
+    )
+    assert f"--policy.language_data_path={tmp_path / 'qa.json'}" in lu
+
+
+def test_plan_covers_the_suites(tmp_path):
+    budget = BUDGETS["quick"]
+    cells, skipped = harness.plan_cells(budget, harness.SUITES, harness.POLICIES, language_data=None)
+    by_suite = {suite: [c for c in cells if c.suite == suite] for suite in harness.SUITES}
+    assert len(by_suite["main"]) == len(budget.tasks) * 3 * len(budget.seeds)
+    assert {c.run.variant for c in by_suite["ablation"]} == set(harness.ABLATIONS)
+    assert len(by_suite["ablation"]) == 3 * len(budget.ablation_seeds) >= 9
+    assert not by_suite["instructions"] and any("--language-data" in note for note in skipped)
+    assert len({c.id for c in cells if c.suite == "main"}) == len(by_suite["main"])
+
+    with_language, _ = harness.plan_cells(budget, ("instructions",), harness.POLICIES, tmp_path / "qa")
+    fields = harness.mantis_config_fields()
+    if {"language_data_path", "language_loss_weight"} <= fields:
+        assert {(c.run.variant, c.instruction_set) for c in with_language} == {
+            (v, s) for v in ("vanilla", "lu") for s in harness.INSTRUCTION_SETS
+        }
+    else:
+        assert not with_language
+
+
+def test_output_folder_refuses_another_budget(tmp_path):
+    no_bin_harness(tmp_path).check_budget()
+    no_bin_harness(tmp_path).check_budget()  # the same budget again is fine
+    with pytest.raises(SystemExit, match="another budget"):
+        no_bin_harness(tmp_path, dataclasses.replace(SMOKE, steps=20)).check_budget()
+
+
+def test_eval_summary_tolerates_missing_inference_counts(tmp_path):
+    plain = harness.read_eval(write_eval_info(tmp_path / "a", 40.0, 5))
+    assert plain["success"] == 40.0 and "inferences_per_episode" not in plain
+    counts = {"mean_inferences_per_episode": 7.0, "inferences_per_step": 0.14}
+    counted = harness.read_eval(write_eval_info(tmp_path / "b", 40.0, 5, counts))
+    assert counted["inferences_per_episode"] == 7.0 and counted["inferences_per_step"] == 0.14
+
+
+@pytest.mark.slow
+def test_harness_end_to_end_on_a_micro_budget(tmp_path):
+    """Record, train (lerobot-train), evaluate two checkpoints (lerobot-eval), and report: Mantis on FetchReach."""
+    output = tmp_path / "bench"
+    argv = [
+        "--budget=smoke",
+        "--suites=main",
+        "--policies=mantis",
+        "--fetch-tasks=FetchReach-v4",
+        "--episodes=1",
+        "--steps=2",
+        "--batch-size=2",
+        "--eval-episodes=1",
+        f"--output={output}",
+    ]
+    assert harness.main(argv) == 0
+    (result_path,) = (output / "cells" / "main").glob("*.json")
+    result = json.loads(result_path.read_text())
+    assert [p["step"] for p in result["convergence"]] == [1, 2] and result["n_episodes"] == 1
+    assert "| FetchReach-v4 |" in (output / "results.md").read_text()
+    assert (output / "plots" / "convergence.png").exists()
+    assert harness.main(argv) == 0  # resumed: the finished cell is read back, not recomputed
+    assert json.loads(result_path.read_text()) == result
