@@ -12,7 +12,8 @@ instruction set:
   intermediate checkpoints are evaluated too (success vs training step, the paper's Fig. 6);
 * ablation: Mantis vanilla DVF / flawed-DVF (no current-frame skip path) / no DVF on the focus task (Table 2);
 * inference: Mantis chunk / temporal_ensemble / adaptive on the focus task: success and model queries per episode;
-* instructions: Mantis vs Mantis-LU on the Fetch env's in-distribution vs held-out paraphrases (needs
+* instructions: Mantis (language-supervised) vs Mantis-LU (not) on the Fetch env's in-distribution vs held-out
+  paraphrases (needs
   --language-data and the Mantis language-supervision fields; skipped otherwise);
 * speed: train step time, select_action latency and peak memory of every policy at the benchmark's sizes and at
   LeRobot's default sizes, measured back to back in one run, as ratios to Mantis-tiny.
@@ -85,8 +86,9 @@ TRAIN_VARIANT_ARGS = {
     "vanilla": [],
     "flawed_dvf": ["--policy.dvf_residual=false"],
     "no_dvf": ["--policy.use_dvf=false"],
-    # Mantis-LU: the paper's β = 0.005 on the conversations of --language-data (path appended by the harness).
-    "lu": ["--policy.language_loss_weight=0.005"],
+    # Language supervision: β = 0.1 on the conversations of --language-data (path appended by the harness), as in the
+    # paper's real-robot fine-tune. Without it ("vanilla") the model is the paper's language-unsupervised Mantis-LU.
+    "language": ["--policy.language_loss_weight=0.1"],
 }
 
 
@@ -100,6 +102,9 @@ class Budget:
     episodes: int  # scripted Fetch episodes recorded per task (failures dropped)
     metaworld_episodes: int
     eval_episodes: int
+    # A failed Meta-World episode runs 500 steps at ≈0.6 s each on a CPU (two 480² software renders per step), so
+    # Meta-World cells evaluate their final checkpoint only, on this many episodes (LeRobot's protocol: 10 per task).
+    metaworld_eval_episodes: int
     seeds: tuple[int, ...]
     ablation_seeds: tuple[int, ...]
     convergence_points: int  # checkpoints evaluated per main cell, evenly spaced, the last one included
@@ -122,6 +127,7 @@ class Budget:
             "episodes",
             "metaworld_episodes",
             "eval_episodes",
+            "metaworld_eval_episodes",
             "convergence_points",
         )
         return {key: getattr(self, key) for key in keys}
@@ -135,6 +141,7 @@ BUDGETS = {
         episodes=2,
         metaworld_episodes=1,
         eval_episodes=2,
+        metaworld_eval_episodes=1,
         seeds=(0,),
         ablation_seeds=(0,),
         convergence_points=2,
@@ -150,8 +157,9 @@ BUDGETS = {
         steps=300,
         batch_size=8,
         episodes=30,
-        metaworld_episodes=5,
+        metaworld_episodes=10,
         eval_episodes=10,
+        metaworld_eval_episodes=10,
         seeds=(0,),
         ablation_seeds=(0, 1, 2),
         convergence_points=3,
@@ -168,6 +176,7 @@ BUDGETS = {
         episodes=100,
         metaworld_episodes=50,
         eval_episodes=50,
+        metaworld_eval_episodes=10,
         seeds=(0, 1, 2),
         ablation_seeds=(0, 1, 2),
         convergence_points=5,
@@ -239,7 +248,7 @@ def plan_cells(
     mantis_fields = mantis_config_fields()
     if "main" in suites:
         cells += [
-            Cell("main", Run(policy, task, seed), convergence=True)
+            Cell("main", Run(policy, task, seed), convergence=not is_metaworld(task))
             for task in budget.tasks
             for policy in policies
             for seed in budget.seeds
@@ -271,7 +280,7 @@ def plan_cells(
 def instruction_cells(
     budget: Budget, mantis_fields: set[str], language_data: Path | None
 ) -> list[Cell] | str:
-    """Hook of the instruction-generalisation table: Mantis (vanilla) vs Mantis-LU ("lu") on the Fetch focus task,
+    """Hook of the instruction-generalisation table: Mantis ("language") vs Mantis-LU ("vanilla") on the focus task,
     each evaluated on the env's in-distribution and held-out paraphrases; a note saying why when it cannot run."""
     if not {"language_data_path", "language_loss_weight"} <= mantis_fields:
         return "MantisConfig has no language-supervision fields yet"
@@ -279,7 +288,7 @@ def instruction_cells(
         return "pass --language-data (a conversation set, e.g. from mantis-scene-qa)"
     return [
         Cell("instructions", Run("mantis", budget.focus_task, seed, variant), instruction_set=instruction_set)
-        for variant in ("vanilla", "lu")
+        for variant in ("language", "vanilla")
         for instruction_set in INSTRUCTION_SETS
         for seed in budget.seeds
     ]
@@ -314,7 +323,7 @@ def train_args(
 ) -> list[str]:
     """lerobot-train's arguments (after the program name) for one run."""
     variant_args = list(TRAIN_VARIANT_ARGS[variant])
-    if variant == "lu":
+    if variant == "language":
         variant_args.append(f"--policy.language_data_path={language_data}")
     save_freq = max(1, budget.steps // budget.convergence_points)
     return [
@@ -417,6 +426,7 @@ def cell_result(
         "expert_success_rate": record.get("expert_success_rate"),
         # The work this cell did itself: a training or evaluation shared with an earlier cell counts there.
         "wall_s": {
+            "record": 0.0 if record.get("reused") else record["seconds"],
             "train": 0.0 if train.get("reused") else train["wall_s"],
             "eval": sum(e["wall_s"] for e in evaluations if not e.get("reused")),
             "cell": cell_s,
@@ -466,7 +476,7 @@ class Harness:
         root = self.dataset_root(task)
         summary_path = root.with_name(f"{task}.record.json")
         if root.exists():
-            return read_json(summary_path) or {"root": str(root), "task": task}
+            return (read_json(summary_path) or {"root": str(root), "task": task}) | {"reused": True}
         tqdm.write(f"recording {task}")
         if is_metaworld(task):
             from lerobot_mantis.metaworld_record import record_metaworld_dataset
@@ -538,7 +548,7 @@ class Harness:
             return summary | {"reused": True}
         shutil.rmtree(eval_dir, ignore_errors=True)
         eval_dir.parent.mkdir(parents=True, exist_ok=True)
-        n = self.budget.eval_episodes
+        n = self.budget.metaworld_eval_episodes if is_metaworld(cell.run.task) else self.budget.eval_episodes
         mode_args = [f"--policy.inference_mode={cell.inference_mode}"] if cell.inference_mode else []
         args = [
             f"--policy.path={self.checkpoint(cell.run, step)}",
@@ -552,13 +562,9 @@ class Harness:
         ]
         tqdm.write(f"evaluating {cell.id} at step {step}")
         start = time.perf_counter()
-        run_logged(
-            [*self.eval_command(cell.run.policy), *args],
-            eval_dir.with_suffix(".log"),
-            cwd=REPO,
-            echo=self.echo,
-        )
-        summary = {"step": step, "wall_s": time.perf_counter() - start, **read_eval(eval_dir)}
+        command = [*self.eval_command(cell.run.policy), *args]
+        cpu = run_logged(command, eval_dir.with_suffix(".log"), cwd=REPO, echo=self.echo)
+        summary = {"step": step, "wall_s": time.perf_counter() - start, "cpu_s": cpu, **read_eval(eval_dir)}
         write_json(eval_dir.with_suffix(".json"), summary)
         return summary
 
@@ -755,7 +761,14 @@ def build_report(output: Path) -> dict:
         "instructions": group("instructions", ("task", "variant", "instruction_set")),
         "speed": speed[-1] if speed else None,
         "cells": [
-            {"id": c["id"], "suite": c["suite"], "success": c["success"], **c["wall_s"]} for c in cells
+            {
+                "id": c["id"],
+                "suite": c["suite"],
+                "success": c["success"],
+                **c["wall_s"],
+                "cpu": sum(c.get("cpu_s", {}).values()),
+            }
+            for c in cells
         ],
     }
 
@@ -796,7 +809,8 @@ def render_markdown(report: dict) -> str:
         lines += [
             f"Budget `{budget['name']}`: {budget['steps']} steps at batch {budget['batch_size']}, "
             f"{budget['episodes']} Fetch / {budget['metaworld_episodes']} Meta-World episodes recorded per task, "
-            f"{budget['eval_episodes']} eval episodes per cell from seed {EVAL_SEED}.",
+            f"{budget['eval_episodes']} Fetch / {budget['metaworld_eval_episodes']} Meta-World eval episodes per cell "
+            f"from seed {EVAL_SEED}.",
             "",
         ]
     policies = [p for p in POLICIES if any(r["policy"] == p for r in report["main"])]
@@ -850,7 +864,7 @@ def render_markdown(report: dict) -> str:
         lines += ["| task | model | id % | heldout % |", "|---|---|---|---|"]
         cell = {(r["task"], r["variant"], r["instruction_set"]): r for r in report["instructions"]}
         for task, variant in dict.fromkeys((r["task"], r["variant"]) for r in report["instructions"]):
-            model = "Mantis-LU" if variant == "lu" else "Mantis"
+            model = "Mantis" if variant == "language" else "Mantis-LU (no language supervision)"
             entries = [
                 _pct(cell[(task, variant, s)]) if (task, variant, s) in cell else "–"
                 for s in INSTRUCTION_SETS
@@ -877,14 +891,23 @@ def render_markdown(report: dict) -> str:
         lines.append("")
     if report["cells"]:
         lines += [
-            "### Wall time per cell (s)",
+            "### Time per cell (s)",
             "",
-            "| cell | train | eval | cell total |",
-            "|---|---|---|---|",
+            "The work each cell did itself: a training or evaluation shared with an earlier cell counts there.",
+            "",
+            "| cell | record wall | train wall | eval wall | cell wall | CPU of the CLIs (train + eval) |",
+            "|---|---|---|---|---|---|",
         ]
         for c in report["cells"]:
-            lines.append(f"| {c['suite']}/{c['id']} | {c['train']:.0f} | {c['eval']:.0f} | {c['cell']:.0f} |")
-        lines.append("")
+            lines.append(
+                f"| {c['suite']}/{c['id']} | {c.get('record', 0):.0f} | {c['train']:.0f} | {c['eval']:.0f} | "
+                f"{c['cell']:.0f} | {c['cpu']:.0f} |"
+            )
+        total_wall, total_cpu = (
+            sum(c["cell"] for c in report["cells"]),
+            sum(c["cpu"] for c in report["cells"]),
+        )
+        lines += [f"| **total** | | | | {total_wall:.0f} | {total_cpu:.0f} |", ""]
     return "\n".join(lines)
 
 
@@ -1000,11 +1023,13 @@ def resolve_budget(args: argparse.Namespace) -> Budget:
         "episodes": args.episodes,
         "metaworld_episodes": args.metaworld_episodes,
         "eval_episodes": args.eval_episodes,
+        "metaworld_eval_episodes": args.metaworld_eval_episodes,
         "seeds": args.seeds,
         "ablation_seeds": args.ablation_seeds,
         "fetch_tasks": args.fetch_tasks,
         "metaworld_tasks": args.metaworld_tasks,
         "focus_task": args.focus_task,
+        "convergence_points": args.convergence_points,
     }
     return dataclasses.replace(BUDGETS[args.budget], **{k: v for k, v in overrides.items() if v is not None})
 
@@ -1027,15 +1052,19 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--batch-size", type=int)
     parser.add_argument("--episodes", type=int, help="Fetch episodes recorded per task")
     parser.add_argument("--metaworld-episodes", type=int)
-    parser.add_argument("--eval-episodes", type=int)
+    parser.add_argument("--eval-episodes", type=int, help="per Fetch cell")
+    parser.add_argument("--metaworld-eval-episodes", type=int, help="per Meta-World cell")
     parser.add_argument("--seeds", type=_tuple(int), help="e.g. 0,1,2")
+    parser.add_argument("--convergence-points", type=int, help="checkpoints evaluated per main cell")
     parser.add_argument("--ablation-seeds", type=_tuple(int))
     parser.add_argument("--fetch-tasks", type=_tuple(str), help="comma-separated; '' for none")
     parser.add_argument(
         "--metaworld-tasks", type=_tuple(str), help=f"comma-separated from {','.join(BENCHMARK_TASKS)}"
     )
     parser.add_argument("--focus-task", help="Fetch task of the ablation/inference/instructions/speed suites")
-    parser.add_argument("--language-data", type=Path, help="conversations for Mantis-LU (instructions suite)")
+    parser.add_argument(
+        "--language-data", type=Path, help="conversations for language supervision (instructions suite)"
+    )
     parser.add_argument("--keep-checkpoints", action="store_true", help="keep the intermediate checkpoints")
     parser.add_argument("--echo", action="store_true", help="stream the CLIs' output to the console")
     parser.add_argument(

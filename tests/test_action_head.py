@@ -1,21 +1,11 @@
 """Tests for the DiT action head: shapes, determinism, masking, dropout, schedules, fp32, learning."""
 
-import pytest
 import torch
 import torch.nn.functional as F
 
 from lerobot_mantis.action_head import DiTActionHead
 
 COND_DIM, ACTION_DIM, CHUNK, N_COND, HIDDEN, HEADS = 16, 3, 4, 2, 64, 4
-
-
-@pytest.fixture(autouse=True)
-def _single_thread():
-    # Tiny models run much faster on one thread, especially when other jobs share the cores.
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def tiny_head(**overrides) -> DiTActionHead:

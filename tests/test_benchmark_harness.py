@@ -61,7 +61,8 @@ def store_cell(tmp_path: Path, out: Harness, cell: Cell, successes: list[float],
         }
         for step, s in zip(steps, successes, strict=True)
     ]
-    result = harness.cell_result(cell, SMOKE, {"expert_success_rate": 1.0}, train, evaluations, cell_s=30.0)
+    record = {"expert_success_rate": 1.0, "seconds": 4.0}
+    result = harness.cell_result(cell, SMOKE, record, train, evaluations, cell_s=30.0)
     harness.write_json(out.cell_path(cell), result)
     return json.loads(out.cell_path(cell).read_text())
 
@@ -99,7 +100,9 @@ def test_finished_training_and_evaluation_are_reused(tmp_path):
     (out.dataset_root("FetchPush-v4") / "meta").mkdir(parents=True)
     result = out.run_cell(cell)
     assert result["success"] == 50.0 and result["n_episodes"] == 2
-    assert result["wall_s"]["train"] == 5.0 and result["wall_s"]["eval"] == 1.0
+    assert result["train"]["step_s"] == 0.5 and result["train"]["reused"]
+    # The cell did neither itself, so its own time excludes them (they count in the cell that ran them).
+    assert result["wall_s"] == {"record": 0.0, "train": 0.0, "eval": 0.0, "cell": result["wall_s"]["cell"]}
 
 
 def test_tables_are_built_from_the_cell_jsons(tmp_path):
@@ -161,10 +164,10 @@ def test_every_policy_trains_on_the_same_data_steps_and_seed(tmp_path):
             assert "--policy.pretrained_backbone_weights=null" in args  # offline: no ImageNet download
     flawed = harness.train_args("mantis", "benchmark", "flawed_dvf", root, tmp_path / "f", budget, seed=2)
     assert "--policy.dvf_residual=false" in flawed
-    lu = harness.train_args(
-        "mantis", "benchmark", "lu", root, tmp_path / "l", budget, 2, tmp_path / "qa.json"
+    language = harness.train_args(
+        "mantis", "benchmark", "language", root, tmp_path / "l", budget, 2, tmp_path / "qa.json"
     )
-    assert f"--policy.language_data_path={tmp_path / 'qa.json'}" in lu
+    assert f"--policy.language_data_path={tmp_path / 'qa.json'}" in language
 
 
 def test_plan_covers_the_suites(tmp_path):
@@ -177,11 +180,17 @@ def test_plan_covers_the_suites(tmp_path):
     assert not by_suite["instructions"] and any("--language-data" in note for note in skipped)
     assert len({c.id for c in cells if c.suite == "main"}) == len(by_suite["main"])
 
+    full, _ = harness.plan_cells(BUDGETS["full"], ("main",), harness.POLICIES, language_data=None)
+    assert {c.run.task for c in full} == set(BUDGETS["full"].fetch_tasks) | set(harness.BENCHMARK_TASKS)
+    # Meta-World's 500-step failed episodes are too slow on a CPU to evaluate every checkpoint.
+    assert {c.convergence for c in full if harness.is_metaworld(c.run.task)} == {False}
+    assert {c.convergence for c in full if not harness.is_metaworld(c.run.task)} == {True}
+
     with_language, _ = harness.plan_cells(budget, ("instructions",), harness.POLICIES, tmp_path / "qa")
     fields = harness.mantis_config_fields()
     if {"language_data_path", "language_loss_weight"} <= fields:
         assert {(c.run.variant, c.instruction_set) for c in with_language} == {
-            (v, s) for v in ("vanilla", "lu") for s in harness.INSTRUCTION_SETS
+            (v, s) for v in ("language", "vanilla") for s in harness.INSTRUCTION_SETS
         }
     else:
         assert not with_language

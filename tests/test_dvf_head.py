@@ -18,16 +18,6 @@ COND_DIM, CAPTION, IMAGE = 64, 128, 64
 B, NV, NQ = 3, 10, 6
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    # These models are tiny; on the shared 2-core box OpenMP's 2-thread barriers cost far more than they
-    # save whenever another process is busy (10-50x slower steps), while 1 thread stays steady.
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
-
-
 def make_head(seed: int = 0, **kwargs) -> DVFHead:
     torch.manual_seed(seed)
     return DVFHead(

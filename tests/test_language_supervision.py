@@ -22,15 +22,6 @@ from lerobot_mantis.scene_qa import (
 pytest_plugins = ("language_fixtures",)  # conversation_data, scene_qa_data
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """The tiny models run faster on one thread than on two shared cores."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def backbone() -> MantisBackbone:
     torch.manual_seed(0)

@@ -35,15 +35,6 @@ ROWS = {
 }
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """The tiny models run faster on one thread than on two shared cores."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 def stage_policy(stage: str, language_data=None, **overrides) -> MantisPolicy:
     torch.manual_seed(0)
     language = {"language_data_path": str(language_data)} if stage == "stage3" else {}
