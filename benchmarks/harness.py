@@ -56,8 +56,9 @@ ABLATIONS = ("vanilla", "flawed_dvf", "no_dvf")
 INFERENCE_MODES = ("chunk", "temporal_ensemble", "adaptive")
 INSTRUCTION_SETS = ("id", "heldout")
 COMMON_POLICY_ARGS = ["--policy.device=cpu", "--policy.push_to_hub=false"]
-# What the suites train ("benchmark": CPU-sized) and LeRobot's own sizes ("default", speed suite only). ACT and DP
-# would fetch ImageNet resnet18 weights from the hub, so their backbones start from scratch like Mantis-tiny's.
+# What the suites train ("benchmark": CPU-sized) and LeRobot's own sizes ("default", speed suite only; Mantis-tiny has
+# one size, the paper-sized model does not fit this machine). ACT and DP would fetch ImageNet resnet18 weights from
+# the hub, so their backbones start from scratch like Mantis-tiny's.
 POLICY_ARGS = {
     ("mantis", "benchmark"): [f"--policy=include {TINY_PRESET}"],
     ("act", "benchmark"): [
@@ -78,7 +79,6 @@ POLICY_ARGS = {
         "--policy.noise_scheduler_type=DDIM",
         "--policy.num_inference_steps=10",
     ],
-    ("mantis", "default"): [f"--policy=include {TINY_PRESET}"],
     ("act", "default"): ["--policy.type=act", "--policy.pretrained_backbone_weights=null"],
     ("diffusion", "default"): ["--policy.type=diffusion", "--policy.pretrained_backbone_weights=null"],
 }
@@ -610,9 +610,8 @@ class Harness:
         probe_dir = path.parent / "probes"
         probe_dir.mkdir(parents=True, exist_ok=True)
         probes = []
-        for policy, size in tqdm([(p, s) for s in self.budget.speed_sizes for p in policies], desc="speed"):
-            if policy == "mantis" and size == "default":
-                continue  # Mantis-tiny has one size; the paper-sized model does not fit this machine
+        pairs = [(p, s) for s in self.budget.speed_sizes for p in policies if (p, s) in POLICY_ARGS]
+        for policy, size in tqdm(pairs, desc="speed"):
             out = probe_dir / f"{policy}-{size}.json"
             command = [
                 sys.executable,
