@@ -8,20 +8,20 @@
 
 Suites; a cell is (policy, task, seed, variant), the variant being a training ablation, an inference mode or an
 instruction set:
-* main: Mantis-tiny, ACT and Diffusion Policy on every Fetch and Meta-World task of the budget and every seed; the
-  intermediate checkpoints are evaluated too (success vs training step, the paper's Fig. 6);
+* main: Mantis-tiny, ACT and Diffusion Policy on every Fetch and Meta-World task of the budget and every seed; on
+  Fetch the intermediate checkpoints are evaluated too (success vs training step, the paper's Fig. 6);
 * ablation: Mantis vanilla DVF / flawed-DVF (no current-frame skip path) / no DVF on the focus task (Table 2);
 * inference: Mantis chunk / temporal_ensemble / adaptive on the focus task: success and model queries per episode;
 * instructions: Mantis (language-supervised) vs Mantis-LU (not) on the Fetch env's in-distribution vs held-out
-  paraphrases (needs
-  --language-data and the Mantis language-supervision fields; skipped otherwise);
+  paraphrases (needs --language-data and the Mantis language-supervision fields; skipped otherwise);
 * speed: train step time, select_action latency and peak memory of every policy at the benchmark's sizes and at
   LeRobot's default sizes, measured back to back in one run, as ratios to Mantis-tiny.
 
 Every policy trains with `lerobot-train` on the same recorded dataset with the same steps, batch size and seed, and
-is evaluated with `lerobot-eval` on the same episode seeds (EVAL_SEED onwards; the recordings use seeds 0..). A cell
-whose result JSON exists is not recomputed, and a finished training or evaluation is reused by every cell that
-needs it, so an interrupted run continues where it stopped. Outputs under --output (default
+is evaluated with `lerobot-eval` (Mantis: `lerobot_mantis.evaluate`, lerobot-eval plus inference counts) on the
+same episode seeds (EVAL_SEED onwards; the recordings use seeds 0..). A cell whose result JSON exists is not
+recomputed, and a finished training or evaluation is reused by every cell that needs it, so an interrupted run
+continues where it stopped. Outputs under --output (default
 outputs/benchmarks/<budget>): results.md, results.json, plots/*.png, cells/<suite>/*.json (one per cell),
 datasets/, runs/<task>/<policy>-<variant>/seed<k>/ (train log, loss curve, checkpoints, evaluations).
 """
@@ -1067,6 +1067,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--keep-checkpoints", action="store_true", help="keep the intermediate checkpoints")
     parser.add_argument("--echo", action="store_true", help="stream the CLIs' output to the console")
     parser.add_argument(
+        "--threads",
+        type=int,
+        help="torch threads per CLI run (OMP_NUM_THREADS); 1 steadies timings on a shared box",
+    )
+    parser.add_argument(
         "--list", action="store_true", help="list the cells and whether each is done, then exit"
     )
     parser.add_argument("--report-only", action="store_true", help="only rebuild the tables and plots")
@@ -1080,6 +1085,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    if args.threads:
+        os.environ["OMP_NUM_THREADS"] = str(
+            args.threads
+        )  # inherited by every lerobot-train / lerobot-eval run
     budget = resolve_budget(args)
     output = (args.output or REPO / "outputs" / "benchmarks" / budget.name).resolve()
     harness = Harness(
