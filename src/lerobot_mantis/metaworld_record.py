@@ -29,7 +29,12 @@ from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 from tqdm import tqdm
 
-from lerobot_mantis.record import IMAGE_WRITER_THREADS, _datasets_progress_bars_disabled, dataset_features
+from lerobot_mantis.record import (
+    IMAGE_WRITER_THREADS,
+    _datasets_progress_bars_disabled,
+    dataset_features,
+    report_recording,
+)
 
 MAX_EPISODE_STEPS = (
     500  # lerobot.envs.metaworld.MetaworldEnv._max_episode_steps, the step limit of lerobot-eval
@@ -174,8 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repo-id", default=None, help="dataset repo id (default: local/<root name>)")
     parser.add_argument("--keep-failures", action="store_true", help="also keep unsuccessful episodes")
     args = parser.parse_args(argv)
-    try:
-        summary = record_metaworld_dataset(
+    return report_recording(
+        "mantis-record-metaworld",
+        lambda: record_metaworld_dataset(
             args.task,
             args.episodes,
             args.root,
@@ -183,17 +189,8 @@ def main(argv: list[str] | None = None) -> int:
             max_steps=args.max_steps,
             keep_failures=args.keep_failures,
             repo_id=args.repo_id,
-        )
-    except KeyboardInterrupt:
-        return 130
-    except (ValueError, FileExistsError) as error:
-        print(f"metaworld_record: error: {error}", file=sys.stderr)
-        return 2
-    print(
-        f"Kept {summary['episodes_kept']}/{summary['episodes_run']} episodes ({summary['frames']} frames, "
-        f"expert success {summary['expert_success_rate']:.0%}) in {summary['seconds']:.0f} s -> {summary['root']}"
+        ),
     )
-    return 0
 
 
 if __name__ == "__main__":

@@ -214,6 +214,23 @@ def record_dataset(
     }
 
 
+def report_recording(program: str, record) -> int:
+    """Run `record()` for a CLI: print its summary, or a clear error; return the process exit code."""
+    try:
+        summary = record()
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, FileExistsError) as error:
+        print(f"{program}: error: {error}", file=sys.stderr)
+        return 2
+    print(
+        f"Kept {summary['episodes_kept']}/{summary['episodes_run']} episodes "
+        f"({summary['frames']} frames, expert success {summary['expert_success_rate']:.0%}) "
+        f"in {summary['seconds']:.0f} s -> {summary['root']} (repo_id {summary['repo_id']})"
+    )
+    return 0
+
+
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="mantis-record", description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="FetchPush-v4", help="Fetch task id (default: %(default)s)")
@@ -239,8 +256,9 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     """Console entry point of `mantis-record`."""
     args = _parse_args(argv)
-    try:
-        summary = record_dataset(
+    return report_recording(
+        "mantis-record",
+        lambda: record_dataset(
             task=args.task,
             episodes=args.episodes,
             root=args.root,
@@ -251,18 +269,8 @@ def main(argv: list[str] | None = None) -> int:
             instruction_set=args.instruction_set,
             keep_failures=args.keep_failures,
             repo_id=args.repo_id,
-        )
-    except KeyboardInterrupt:
-        return 130
-    except (ValueError, FileExistsError) as error:
-        print(f"mantis-record: error: {error}", file=sys.stderr)
-        return 2
-    print(
-        f"Kept {summary['episodes_kept']}/{summary['episodes_run']} episodes "
-        f"({summary['frames']} frames, expert success {summary['expert_success_rate']:.0%}) "
-        f"in {summary['seconds']:.0f} s -> {summary['root']} (repo_id {summary['repo_id']})"
+        ),
     )
-    return 0
 
 
 if __name__ == "__main__":
