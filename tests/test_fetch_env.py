@@ -11,9 +11,7 @@ import pytest
 import torch
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
-from lerobot.processor import PolicyProcessorPipeline
-from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
-from lerobot.scripts.lerobot_eval import rollout
+from lerobot_eval_rollout import eval_rollout
 
 from lerobot_mantis.envs import (
     INSTRUCTION_SETS,
@@ -180,22 +178,7 @@ def test_lerobot_eval_rollout_reads_instruction_and_success():
     cfg = FetchEnv(task="FetchPickAndPlace-v4")
     vec_env = cfg.create_envs(2)["fetch"][0]
     policy = ExpertFromState(cfg.task, n_envs=2)
-    env_preprocessor, env_postprocessor = cfg.get_env_processors()
-    postprocessor = PolicyProcessorPipeline(
-        steps=[], to_transition=policy_action_to_transition, to_output=transition_to_policy_action
-    )
-    try:
-        data = rollout(
-            vec_env,
-            policy,
-            env_preprocessor,
-            env_postprocessor,
-            PolicyProcessorPipeline(steps=[]),
-            postprocessor,
-            seeds=[1000, 1001],
-        )
-    finally:
-        vec_env.close()
+    data = eval_rollout(cfg, vec_env, policy, seeds=[1000, 1001])
     assert data["action"].shape == (2, cfg.episode_length, 4)
     assert data["success"].any(dim=1).all()  # lerobot-eval's pc_success criterion
     expected = [instruction_for(cfg.task, seed, "id") for seed in (1000, 1001)]

@@ -10,9 +10,7 @@ import pytest
 import torch
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.datasets import LeRobotDataset
-from lerobot.processor import PolicyProcessorPipeline
-from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
-from lerobot.scripts.lerobot_eval import rollout
+from lerobot_eval_rollout import eval_rollout
 
 from lerobot_mantis.envs import MULTI_OBJECT_TASKS, STATE_DIMS, FetchEnv, make_fetch_env
 from lerobot_mantis.envs.instructions import (
@@ -303,23 +301,8 @@ def test_lerobot_eval_rollout_reads_instruction_and_success():
     cfg = FetchEnv(task=ZONES, instruction_set="reasoning")
     vec_env = cfg.create_envs(2)["fetch"][0]
     policy = ExpertOnGroundTruth(vec_env, cfg.task)
-    env_preprocessor, env_postprocessor = cfg.get_env_processors()
-    postprocessor = PolicyProcessorPipeline(
-        steps=[], to_transition=policy_action_to_transition, to_output=transition_to_policy_action
-    )
-    try:
-        data = rollout(
-            vec_env,
-            policy,
-            env_preprocessor,
-            env_postprocessor,
-            PolicyProcessorPipeline(steps=[]),
-            postprocessor,
-            seeds=[1000, 1001],
-        )
-        first_tasks = policy.tasks_seen[0]
-    finally:
-        vec_env.close()
+    data = eval_rollout(cfg, vec_env, policy, seeds=[1000, 1001])
+    first_tasks = policy.tasks_seen[0]
     assert data["success"].any(dim=1).all()
     reasoning = {text for text, _, _ in MULTI_OBJECT_INSTRUCTIONS[ZONES]["reasoning"].texts()}
     assert set(first_tasks) <= reasoning

@@ -47,6 +47,17 @@ def pretrained(policy, tmp_path_factory):
     return folder
 
 
+def hub_client_env(hub: HubStandIn, tmp_path) -> dict:
+    """Environment variables that point a huggingface_hub client at the stand-in, online, with a fresh cache."""
+    return {
+        "HF_ENDPOINT": hub.endpoint,
+        "HF_TOKEN": TOKEN,
+        "HF_HUB_OFFLINE": "0",
+        "HF_HOME": str(tmp_path / "hf_home"),
+        "HF_HUB_DISABLE_TELEMETRY": "1",
+    }
+
+
 def _million(module) -> str:
     return f"{sum(p.numel() for p in module.parameters()) / 1e6:.1f} M"
 
@@ -93,11 +104,7 @@ def test_mantis_push_uploads_the_folder_and_card_to_a_hub(pretrained, tmp_path):
         run(
             command + ["--eval-info", str(eval_info)],
             timeout=240,
-            HF_ENDPOINT=hub.endpoint,
-            HF_TOKEN=TOKEN,
-            HF_HUB_OFFLINE="0",
-            HF_HOME=str(tmp_path / "hf_home"),
-            HF_HUB_DISABLE_TELEMETRY="1",
+            **hub_client_env(hub, tmp_path),
         )
         files = hub.files("standin-user/mantis-tiny")
     assert hub.unexpected == []
@@ -136,11 +143,7 @@ def test_lerobot_train_pushes_weights_config_processors_and_card(tmp_path):
                 f"--policy.repo_id={repo_id}",
             ],
             timeout=600,
-            HF_ENDPOINT=hub.endpoint,
-            HF_TOKEN=TOKEN,
-            HF_HUB_OFFLINE="0",
-            HF_HOME=str(tmp_path / "hf_home"),
-            HF_HUB_DISABLE_TELEMETRY="1",
+            **hub_client_env(hub, tmp_path),
             MUJOCO_GL="egl",
         )
         files = hub.files(repo_id)

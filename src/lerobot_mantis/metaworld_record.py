@@ -17,9 +17,7 @@ error or Ctrl-C leaves no half-written dataset behind.
 """
 
 import argparse
-import shutil
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -30,10 +28,9 @@ from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 from tqdm import tqdm
 
 from lerobot_mantis.record import (
-    IMAGE_WRITER_THREADS,
-    _datasets_progress_bars_disabled,
     dataset_features,
     report_recording,
+    staged_dataset,
 )
 
 MAX_EPISODE_STEPS = (
@@ -113,47 +110,33 @@ def record_metaworld_dataset(
         raise ValueError(f"episodes must be a positive number of episodes to run, got {episodes}.")
     if not 0 < max_steps <= MAX_EPISODE_STEPS:
         raise ValueError(f"max_steps must be in 1..{MAX_EPISODE_STEPS}, got {max_steps}.")
-    if root.exists():
-        raise FileExistsError(f"{root} already exists: pass another root, or delete the old dataset first.")
     repo_id = repo_id or f"local/{root.name}"
     start = time.perf_counter()
     env = _expert_env(task)
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
     successes = 0
     try:
-        dataset = LeRobotDataset.create(
-            repo_id,
-            fps=env_cfg.fps,
-            features=dataset_features(env_cfg),
-            root=staging / "dataset",
-            use_videos=False,
-            image_writer_threads=IMAGE_WRITER_THREADS,
-        )
-        try:
-            with _datasets_progress_bars_disabled(), warnings.catch_warnings():
-                # Every scripted policy warns that its gains exceed the [-1, 1] action range; the env clips.
-                warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
-                for episode_seed in tqdm(
-                    range(seed, seed + episodes), desc=f"recording {task}", disable=not progress
-                ):
-                    success = _record_episode(env, dataset, episode_seed, max_steps)
-                    successes += success
-                    if success or keep_failures:
-                        dataset.save_episode()
-                    else:
-                        dataset.clear_episode_buffer()
-        finally:
-            dataset.finalize()  # also on errors: stops the image-writer threads before the folder is deleted
-        if dataset.num_episodes == 0:
-            raise RuntimeError(
-                f"The {task} scripted policy solved none of the {episodes} episodes, so nothing was written. "
-                "Pass keep_failures to record them anyway."
-            )
-        (staging / "dataset").rename(root)
+        with (
+            staged_dataset(root, repo_id, env_cfg.fps, dataset_features(env_cfg)) as dataset,
+            warnings.catch_warnings(),
+        ):
+            # Every scripted policy warns that its gains exceed the [-1, 1] action range; the env clips.
+            warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
+            for episode_seed in tqdm(
+                range(seed, seed + episodes), desc=f"recording {task}", disable=not progress
+            ):
+                success = _record_episode(env, dataset, episode_seed, max_steps)
+                successes += success
+                if success or keep_failures:
+                    dataset.save_episode()
+                else:
+                    dataset.clear_episode_buffer()
     finally:
         env.close()
-        shutil.rmtree(staging, ignore_errors=True)
+    if dataset.num_episodes == 0:
+        raise RuntimeError(
+            f"The {task} scripted policy solved none of the {episodes} episodes, so nothing was written. "
+            "Pass keep_failures to record them anyway."
+        )
     return {
         "root": str(root),
         "repo_id": repo_id,

@@ -83,6 +83,41 @@ def _datasets_progress_bars_disabled():
             datasets.enable_progress_bars()
 
 
+@contextlib.contextmanager
+def staged_dataset(root: Path, repo_id: str, fps: int, features: dict):
+    """Yield a new LeRobotDataset that is written next to `root` and moved there once finalized.
+
+    `root` receives the dataset only when the block ends normally with at least one saved episode; an
+    exception in the block leaves nothing. Finalizing (which also stops the image-writer threads) holds Ctrl-C.
+    """
+    if root.exists():
+        raise FileExistsError(
+            f"{root} already exists. LeRobotDataset.create needs a new folder: pass another --root, "
+            "or delete the old dataset first."
+        )
+    root.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
+    try:
+        dataset = LeRobotDataset.create(
+            repo_id,
+            fps=fps,
+            features=features,
+            root=staging / "dataset",
+            use_videos=False,
+            image_writer_threads=IMAGE_WRITER_THREADS,
+        )
+        try:
+            with _datasets_progress_bars_disabled():
+                yield dataset
+        finally:
+            with _interrupts_deferred():
+                dataset.finalize()
+        if dataset.num_episodes > 0:
+            (staging / "dataset").rename(root)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
 def _record_episode(env: FetchPixelObservation, expert, dataset: LeRobotDataset, seed: int) -> bool:
     """Run the expert for one episode, adding every (observation, action) frame; return its success."""
     observation, _ = env.reset(seed=seed)
@@ -150,11 +185,6 @@ def record_dataset(
         )
     if episodes <= 0:
         raise ValueError(f"episodes must be a positive number of episodes to run, got {episodes}.")
-    if root.exists():
-        raise FileExistsError(
-            f"{root} already exists. LeRobotDataset.create needs a new folder: pass another --root, "
-            "or delete the old dataset first."
-        )
     repo_id = repo_id or f"local/{root.name}"
     env_cfg = FetchEnv(
         task=task,
@@ -164,30 +194,10 @@ def record_dataset(
         instruction_set=instruction_set,
     )
     start = time.perf_counter()
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
-    try:
-        dataset = LeRobotDataset.create(
-            repo_id,
-            fps=env_cfg.fps,
-            features=dataset_features(env_cfg),
-            root=staging / "dataset",
-            use_videos=False,
-            image_writer_threads=IMAGE_WRITER_THREADS,
+    with staged_dataset(root, repo_id, env_cfg.fps, dataset_features(env_cfg)) as dataset:
+        episodes_run, successes, interrupted = _record_episodes(
+            dataset, env_cfg, range(seed, seed + episodes), keep_failures, progress
         )
-        try:
-            with _datasets_progress_bars_disabled():
-                episodes_run, successes, interrupted = _record_episodes(
-                    dataset, env_cfg, range(seed, seed + episodes), keep_failures, progress
-                )
-        finally:
-            # Also on errors: stops the image-writer threads before the staging folder is deleted.
-            with _interrupts_deferred():
-                dataset.finalize()
-        if dataset.num_episodes > 0:
-            (staging / "dataset").rename(root)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
 
     if interrupted:
         kept = (
