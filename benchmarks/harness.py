@@ -439,6 +439,29 @@ def cell_result(
     }
 
 
+def do_nothing_success(task: str, seeds: range) -> dict:
+    """Success of a policy that never moves (zero actions) on the Fetch scenes of `seeds`: the floor every learner
+    gets for free, since some scenes start with the object already at its goal."""
+    import numpy as np
+
+    from lerobot_mantis.envs import FetchEnv, make_fetch_env
+
+    env_cfg = FetchEnv(task=task, front_size=FETCH_CAMERA_SIZE, wrist_size=FETCH_CAMERA_SIZE)
+    env = make_fetch_env(task, **env_cfg.gym_kwargs)
+    solved = []
+    try:
+        for seed in seeds:
+            env.reset(seed=seed)
+            success = terminated = truncated = False
+            while not (terminated or truncated):
+                _, _, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, np.float32))
+                success |= bool(info["is_success"])  # lerobot-eval's criterion: success at any step
+            solved.append(success)
+    finally:
+        env.close()
+    return {"task": task, "seeds": list(seeds), "solved": solved, "success": 100.0 * statistics.mean(solved)}
+
+
 @dataclass
 class Harness:
     """Runs cells under `output`, reusing every dataset, training and evaluation that is already complete."""
@@ -581,6 +604,15 @@ class Harness:
         steps = self.checkpoint_steps(run)
         for step in steps[:-1]:
             shutil.rmtree(self.checkpoint(run, step).parent)
+
+    def do_nothing(self, task: str) -> dict:
+        """The do-nothing floor of a Fetch task on the evaluation seeds, computed once (see do_nothing_success)."""
+        path = self.output / "baselines" / f"do_nothing-{task}.json"
+        if (result := read_json(path)) is not None:
+            return result
+        result = do_nothing_success(task, range(EVAL_SEED, EVAL_SEED + self.budget.eval_episodes))
+        write_json(path, result)
+        return result
 
     def run_cell(self, cell: Cell) -> dict:
         """The cell's result: read from its JSON if it exists, else computed (recording, training, evaluation)."""
@@ -752,8 +784,10 @@ def build_report(output: Path) -> dict:
         return rows
 
     speed = [json.loads(p.read_text()) for p in sorted((output / "cells" / "speed").glob("*.json"))]
+    baselines = [json.loads(p.read_text()) for p in sorted((output / "baselines").glob("do_nothing-*.json"))]
     return {
         "budget": read_json(output / "budget.json"),
+        "do_nothing": {b["task"]: b["success"] for b in baselines},
         "main": group("main", ("task", "policy")),
         "ablation": group("ablation", ("task", "variant")),
         "inference": group("inference", ("task", "inference_mode")),
@@ -816,18 +850,28 @@ def render_markdown(report: dict) -> str:
     if report["main"]:
         tasks = list(dict.fromkeys(r["task"] for r in report["main"]))
         cell = {(r["task"], r["policy"]): r for r in report["main"]}
+        floor = report.get("do_nothing", {})
+        floor_header = " do nothing (zero actions) |" if floor else ""
         lines += ["### Success rate (%) per task", ""]
-        lines += ["| task | " + " | ".join(POLICY_LABELS[p] for p in policies) + " |"]
-        lines += ["|---|" + "---|" * len(policies)]
+        lines += ["| task | " + " | ".join(POLICY_LABELS[p] for p in policies) + " |" + floor_header]
+        lines += ["|---|" + "---|" * (len(policies) + bool(floor))]
         for task in tasks:
             entries = [_pct(cell[(task, p)]) if (task, p) in cell else "–" for p in policies]
+            if floor:
+                entries.append(_num(floor.get(task), ".1f"))
             lines.append(f"| {task} | " + " | ".join(entries) + " |")
         if len(tasks) > 1:
             means = [
                 _num(_mean_or_none([cell[(t, p)]["success"] for t in tasks if (t, p) in cell]), ".1f")
                 for p in policies
             ]
-            lines.append("| **mean** | " + " | ".join(means) + " |")
+            lines.append("| **mean** | " + " | ".join(means) + " |" + (" |" if floor else ""))
+        if floor:
+            lines += [
+                "",
+                "*do nothing*: a policy that never moves, on the same evaluation scenes; a success rate at this "
+                "floor means the policy solved only scenes that start solved.",
+            ]
         lines += ["", "### Train step time in s (total parameters), from the lerobot-train logs", ""]
         lines += ["| task | " + " | ".join(POLICY_LABELS[p] for p in policies) + " |"]
         lines += ["|---|" + "---|" * len(policies)]
@@ -937,6 +981,12 @@ def plot_report(report: dict, plots_dir: Path) -> list[Path]:
                 label=POLICY_LABELS[policy],
                 capsize=3,
             )
+        floor = report.get("do_nothing", {})
+        for t, task in enumerate(tasks):
+            if task in floor:
+                ax.hlines(floor[task], t - 0.45, t + 0.45, colors="k", linestyles="--", linewidth=1)
+        if floor:
+            ax.plot([], [], "k--", linewidth=1, label="do nothing")
         ax.set_xticks(range(len(tasks)), tasks, rotation=15)
         ax.set(ylabel="success (%)", ylim=(0, 105), title="Success per task")
         ax.legend()
@@ -1125,6 +1175,10 @@ def main(argv: list[str] | None = None) -> int:
             except (RuntimeError, subprocess.SubprocessError) as error:
                 failures.append(f"{cell.suite}/{cell.id}: {error}")
                 tqdm.write(f"FAILED {failures[-1]}")
+        for task in dict.fromkeys(
+            c.run.task for c in cells if c.suite == "main" and not is_metaworld(c.run.task)
+        ):
+            harness.do_nothing(task)
         if "speed" in args.suites:
             try:
                 harness.run_speed(args.policies)

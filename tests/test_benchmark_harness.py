@@ -148,6 +148,24 @@ def test_tables_are_built_from_the_cell_jsons(tmp_path):
     assert json.loads((out.output / "results.json").read_text())["main"][0]["task"] == "FetchPush-v4"
 
 
+
+def test_do_nothing_floor_counts_the_scenes_that_start_solved():
+    # Evaluation scene 1009 of FetchPush-v4 starts with the puck already on its goal; 1008 does not.
+    floor = harness.do_nothing_success("FetchPush-v4", range(1008, 1010))
+    assert floor["solved"] == [False, True] and floor["success"] == 50.0
+
+
+def test_do_nothing_floor_is_stored_once_and_shown_next_to_the_policies(tmp_path):
+    out = no_bin_harness(tmp_path)
+    store_cell(tmp_path, out, Cell("main", Run("mantis", "FetchPush-v4", 0), convergence=True), [10.0])
+    stored = {"task": "FetchPush-v4", "seeds": [1000, 1001], "solved": [False, True], "success": 50.0}
+    harness.write_json(out.output / "baselines" / "do_nothing-FetchPush-v4.json", stored)
+    assert out.do_nothing("FetchPush-v4") == stored  # read back, not recomputed
+    markdown, plots = harness.write_report(out.output)
+    assert "| task | Mantis-tiny | do nothing (zero actions) |" in markdown
+    assert "| FetchPush-v4 | 10.0 | 50.0 |" in markdown
+    assert "success_per_task.png" in {p.name for p in plots}
+
 def test_every_policy_trains_on_the_same_data_steps_and_seed(tmp_path):
     budget = BUDGETS["quick"]
     root = tmp_path / "datasets" / "FetchPush-v4"
