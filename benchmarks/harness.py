@@ -48,6 +48,9 @@ from lerobot_mantis.metaworld_record import BENCHMARK_TASKS
 REPO = Path(__file__).resolve().parents[1]
 TINY_PRESET = REPO / "configs" / "policy" / "mantis_tiny.json"
 EVAL_SEED = 1000  # lerobot-eval's default start seed, the same for every cell
+# Expert episodes for the held-out action error: seeds disjoint from the recordings (0..) and the evaluations (1000..).
+HELD_OUT_SEED = 5000
+HELD_OUT_EPISODES = 5
 FETCH_CAMERA_SIZE = 128  # front and wrist alike: Diffusion Policy needs every camera at the same shape
 POLICIES = ("mantis", "act", "diffusion")
 POLICY_LABELS = {"mantis": "Mantis-tiny", "act": "ACT", "diffusion": "Diffusion Policy"}
@@ -462,6 +465,34 @@ def do_nothing_success(task: str, seeds: range) -> dict:
     return {"task": task, "seeds": list(seeds), "solved": solved, "success": 100.0 * statistics.mean(solved)}
 
 
+def held_out_action_error(checkpoint: Path, dataset_root: Path) -> dict:
+    """Mean squared error between a checkpoint's first predicted action, clipped to Fetch's action space [-1, 1] as
+    the env executes it, and the expert's, over every frame of the held-out expert episodes at `dataset_root`: a
+    learning signal comparable across policies (each un-normalises its own way) that still moves while success sits
+    at the do-nothing floor."""
+    import torch
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+    from lerobot.utils.constants import ACTION
+
+    config = PreTrainedConfig.from_pretrained(checkpoint)
+    config.device = "cpu"
+    policy = get_policy_class(config.type).from_pretrained(checkpoint, config=config).eval()
+    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(checkpoint))
+    dataset = LeRobotDataset(f"local/{dataset_root.name}", root=dataset_root)
+    keys = [k for k in dataset.features if k.startswith("observation.")]
+    errors = []
+    with torch.no_grad():
+        for index in range(len(dataset)):
+            frame = dataset[index]
+            policy.reset()  # a fresh query: the first action of a new chunk
+            batch = preprocessor({k: frame[k] for k in keys} | {"task": frame["task"]})
+            action = postprocessor(policy.select_action(batch)).clamp(-1.0, 1.0)
+            errors.append(torch.mean((action[0] - frame[ACTION]) ** 2).item())
+    return {"action_mse": statistics.mean(errors), "frames": len(errors), "episodes": dataset.num_episodes}
+
+
 @dataclass
 class Harness:
     """Runs cells under `output`, reusing every dataset, training and evaluation that is already complete."""
@@ -611,6 +642,32 @@ class Harness:
         if (result := read_json(path)) is not None:
             return result
         result = do_nothing_success(task, range(EVAL_SEED, EVAL_SEED + self.budget.eval_episodes))
+        write_json(path, result)
+        return result
+
+    def action_error(self, run: Run) -> dict:
+        """Held-out action error of the run's final checkpoint on a Fetch task, computed once."""
+        path = self.output / "action_error" / f"{run.task}__{run.name}__seed{run.seed}.json"
+        if (result := read_json(path)) is not None:
+            return result
+        root = self.dataset_root(run.task).with_name(f"{run.task}-heldout")
+        if not root.exists():
+            from lerobot_mantis.record import record_dataset
+
+            tqdm.write(f"recording held-out {run.task} episodes")
+            record_dataset(
+                run.task,
+                HELD_OUT_EPISODES,
+                root,
+                seed=HELD_OUT_SEED,
+                front_size=FETCH_CAMERA_SIZE,
+                wrist_size=FETCH_CAMERA_SIZE,
+                progress=False,
+            )
+        tqdm.write(f"held-out action error of {run.task} {run.name} seed {run.seed}")
+        result = dataclasses.asdict(run) | held_out_action_error(
+            self.checkpoint(run, self.budget.steps), root
+        )
         write_json(path, result)
         return result
 
@@ -788,6 +845,7 @@ def build_report(output: Path) -> dict:
     return {
         "budget": read_json(output / "budget.json"),
         "do_nothing": {b["task"]: b["success"] for b in baselines},
+        "action_error": _action_error_rows(output),
         "main": group("main", ("task", "policy")),
         "ablation": group("ablation", ("task", "variant")),
         "inference": group("inference", ("task", "inference_mode")),
@@ -804,6 +862,29 @@ def build_report(output: Path) -> dict:
             for c in cells
         ],
     }
+
+
+def _action_error_rows(output: Path) -> list[dict]:
+    """Held-out action error per (task, policy, variant): mean and std over the seeds that have one."""
+    groups: dict[tuple, list[float]] = {}
+    for path in sorted((output / "action_error").glob("*.json")):
+        result = json.loads(path.read_text())
+        key = (result["task"], result["policy"], result["variant"])
+        groups.setdefault(key, []).append(result["action_mse"])
+    rows = []
+    for (task, policy, variant), values in groups.items():
+        mean, std = mean_std(values)
+        rows.append(
+            {
+                "task": task,
+                "policy": policy,
+                "variant": variant,
+                "action_mse": mean,
+                "std": std,
+                "seeds": len(values),
+            }
+        )
+    return rows
 
 
 def _mean_or_none(values: list[float | None]) -> float | None:
@@ -878,6 +959,26 @@ def render_markdown(report: dict) -> str:
         for task in tasks:
             entries = [_step_time(cell[(task, p)]) if (task, p) in cell else "–" for p in policies]
             lines.append(f"| {task} | " + " | ".join(entries) + " |")
+        lines.append("")
+    if report.get("action_error"):
+        lines += [
+            "### Held-out action error (MSE of the first predicted action, clipped to [-1, 1], vs the expert's; lower is better)",
+            "",
+            f"Every frame of {HELD_OUT_EPISODES} expert episodes from seeds {HELD_OUT_SEED}.., unseen in training "
+            "and evaluation; final checkpoints; mean ± std over seeds.",
+            "",
+            "| task | policy | variant | action MSE | seeds |",
+            "|---|---|---|---|---|",
+        ]
+        for row in sorted(
+            report["action_error"],
+            key=lambda r: (r["task"], POLICIES.index(r["policy"]), ABLATIONS.index(r["variant"])),
+        ):
+            spread = f" ± {row['std']:.4f}" if row["seeds"] > 1 else ""
+            lines.append(
+                f"| {row['task']} | {POLICY_LABELS[row['policy']]} | {row['variant']} | "
+                f"{row['action_mse']:.4f}{spread} | {row['seeds']} |"
+            )
         lines.append("")
     if report["ablation"]:
         lines += [
@@ -1179,6 +1280,10 @@ def main(argv: list[str] | None = None) -> int:
             c.run.task for c in cells if c.suite == "main" and not is_metaworld(c.run.task)
         ):
             harness.do_nothing(task)
+        trained = [c.run for c in cells if c.suite in ("main", "ablation") and not is_metaworld(c.run.task)]
+        for run in dict.fromkeys(trained):
+            if harness.cell_path(next(c for c in cells if c.run == run)).exists():
+                harness.action_error(run)
         if "speed" in args.suites:
             try:
                 harness.run_speed(args.policies)

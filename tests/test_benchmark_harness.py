@@ -148,7 +148,6 @@ def test_tables_are_built_from_the_cell_jsons(tmp_path):
     assert json.loads((out.output / "results.json").read_text())["main"][0]["task"] == "FetchPush-v4"
 
 
-
 def test_do_nothing_floor_counts_the_scenes_that_start_solved():
     # Evaluation scene 1009 of FetchPush-v4 starts with the puck already on its goal; 1008 does not.
     floor = harness.do_nothing_success("FetchPush-v4", range(1008, 1010))
@@ -165,6 +164,7 @@ def test_do_nothing_floor_is_stored_once_and_shown_next_to_the_policies(tmp_path
     assert "| task | Mantis-tiny | do nothing (zero actions) |" in markdown
     assert "| FetchPush-v4 | 10.0 | 50.0 |" in markdown
     assert "success_per_task.png" in {p.name for p in plots}
+
 
 def test_every_policy_trains_on_the_same_data_steps_and_seed(tmp_path):
     budget = BUDGETS["quick"]
@@ -248,7 +248,14 @@ def test_harness_end_to_end_on_a_micro_budget(tmp_path):
     (result_path,) = (output / "cells" / "main").glob("*.json")
     result = json.loads(result_path.read_text())
     assert [p["step"] for p in result["convergence"]] == [1, 2] and result["n_episodes"] == 1
-    assert "| FetchReach-v4 |" in (output / "results.md").read_text()
+    markdown = (output / "results.md").read_text()
+    assert "| FetchReach-v4 |" in markdown and "do nothing (zero actions)" in markdown
     assert (output / "plots" / "convergence.png").exists()
+    # The final checkpoint's action error on held-out expert episodes: every frame of the 5 episodes (50 steps each).
+    (error_path,) = (output / "action_error").glob("*.json")
+    error = json.loads(error_path.read_text())
+    assert error["policy"] == "mantis" and error["frames"] == harness.HELD_OUT_EPISODES * 50
+    assert 0.0 < error["action_mse"] < 4.0  # actions live in [-1, 1]
+    assert f"| FetchReach-v4 | Mantis-tiny | vanilla | {error['action_mse']:.4f} | 1 |" in markdown
     assert harness.main(argv) == 0  # resumed: the finished cell is read back, not recomputed
     assert json.loads(result_path.read_text()) == result
