@@ -350,13 +350,24 @@ def test_norm_stats_entry_is_required(tmp_path):
         load_action_stats(path, "aloha")
 
 
-def test_cli_writes_the_folder(official, tmp_path):
+@pytest.mark.parametrize(
+    ("unnorm_key", "flags", "binarised"),
+    [
+        ("fetch", [], False),
+        ("libero_goal", [], True),  # the official LIBERO wrapper's post-processing
+        ("libero_goal", ["--no-binarize-gripper"], False),
+        ("fetch", ["--binarize-gripper"], True),
+    ],
+)
+def test_cli_writes_the_folder_and_chooses_the_gripper_command(
+    official, tmp_path, unnorm_key, flags, binarised
+):
     stats = tmp_path / "norm_stats.json"
     stats.write_text(
-        json.dumps({"fetch": {"action": {"min": ACTION_MIN.tolist(), "max": ACTION_MAX.tolist()}}})
+        json.dumps({unnorm_key: {"action": {"min": ACTION_MIN.tolist(), "max": ACTION_MAX.tolist()}}})
     )
     out = tmp_path / "pretrained_model"
-    argv = [str(official[0]), "--output", str(out), "--norm-stats", str(stats), "--unnorm-key", "fetch"]
+    argv = [str(official[0]), "--output", str(out), "--norm-stats", str(stats), "--unnorm-key", unnorm_key]
     argv += [
         "--preset",
         str(PRESETS / "mantis_tiny.json"),
@@ -364,6 +375,7 @@ def test_cli_writes_the_folder(official, tmp_path):
         f"{FRONT}={FRONT_SIZE}",
         "--camera",
         f"{WRIST}={WRIST_SIZE}",
+        *flags,
     ]
     assert main(argv) == 0
     assert {p.name for p in out.iterdir()} >= {
@@ -372,6 +384,12 @@ def test_cli_writes_the_folder(official, tmp_path):
         "policy_preprocessor.json",
         "policy_postprocessor.json",
     }
+    _, post = make_pre_post_processors(PreTrainedConfig.from_pretrained(out), pretrained_path=str(out))
+    # The gripper's range is [0, 1]: normalised +0.2 / -0.2 un-normalise to 0.6 / 0.4, either side of 0.5.
+    actions = post(torch.tensor([[0.0, 0.0, 0.0, 0.2], [0.0, 0.0, 0.0, -0.2]]))
+    expected_gripper = torch.tensor([-1.0, 1.0]) if binarised else torch.tensor([0.6, 0.4])
+    assert torch.allclose(actions[:, -1], expected_gripper)
+    assert torch.allclose(actions[:, :-1], ((ACTION_MIN + ACTION_MAX) / 2)[:-1].expand(2, -1))
 
 
 def test_reload_needs_no_base_weights(converted, monkeypatch):

@@ -1,6 +1,10 @@
 """MantisPolicy on the tiny preset: losses, padding, save/load, inference paths and input validation."""
 
 import copy
+import dataclasses
+import json
+import subprocess
+import sys
 
 import pytest
 import torch
@@ -175,6 +179,37 @@ def test_processors_roundtrip_with_eval_overrides(policy, tmp_path):
         {FRONT: torch.rand(3, 128, 128), WRIST: torch.rand(3, 64, 64), "task": "push", ACTION: torch.ones(4)}
     )
     assert out[FRONT].shape == (1, 3, 128, 128) and torch.allclose(out[ACTION], torch.full((1, 4), 0.5))
+
+
+def test_gripper_binarizer_runs_after_unnormalising_and_survives_a_reload(policy, tmp_path):
+    config = dataclasses.replace(policy.config, binarize_gripper=True, gripper_threshold=0.25)
+    stats = {ACTION: {"min": torch.zeros(4), "max": torch.ones(4)}}
+    pre, post = make_pre_post_processors(config, dataset_stats=stats)
+    pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    saved = json.loads((tmp_path / "policy_postprocessor.json").read_text())
+    assert [step["registry_name"] for step in saved["steps"]] == [
+        "unnormalizer_processor",
+        "mantis_gripper_binarizer",
+        "device_processor",
+    ]
+    _, reloaded = make_pre_post_processors(config, pretrained_path=str(tmp_path))
+    # Un-normalised grippers 0.3 and 0.2 fall either side of the 0.25 threshold; the arm dims pass through.
+    actions = reloaded(torch.tensor([[1.0, -1.0, 0.0, -0.4], [0.0, 0.0, 0.0, -0.6]]))
+    assert torch.allclose(actions, torch.tensor([[1.0, 0.0, 0.5, -1.0], [0.5, 0.5, 0.5, 1.0]]))
+    # A fresh process that imports only the plugin package (as lerobot-eval does) loads the saved pipeline.
+    load = (
+        "import sys, torch, lerobot_mantis; from lerobot.processor import PolicyProcessorPipeline; "
+        "from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action; "
+        "post = PolicyProcessorPipeline.from_pretrained(sys.argv[1], config_filename='policy_postprocessor.json', "
+        "to_transition=policy_action_to_transition, to_output=transition_to_policy_action); "
+        "print(post(torch.tensor([[0.0, 0.0, 0.0, -0.6]]))[0, -1].item())"
+    )
+    result = subprocess.run([sys.executable, "-c", load, str(tmp_path)], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.strip().splitlines()[-1] == "1.0"
+    _, continuous = make_pre_post_processors(policy.config, dataset_stats=stats)
+    assert "GripperBinarizerStep" not in [step.__class__.__name__ for step in continuous.steps]
 
 
 # ------------------------------------------------------------------------------------------------- bad input

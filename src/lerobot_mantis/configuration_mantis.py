@@ -44,6 +44,13 @@ class MantisConfig(PreTrainedConfig):
     ate_target_fraction: float = 0.01  # top fraction of primary patches by instruction->image attention
     ate_dynamic_fraction: float = 0.12  # fraction of primary patches least similar to the previous frame
     ate_attention_layers: list[int] | None = None  # backbone decoder layers to average; None = all
+    # LIBERO-style gripper command (the official LIBERO wrapper): after un-normalisation the last action dim becomes
+    # gripper_value_at_or_above where it is >= gripper_threshold, else gripper_value_below. The official data has the
+    # gripper in [0, 1] with 1 = open, LIBERO/robosuite takes -1 = open. mantis-convert-official sets it for libero_*.
+    binarize_gripper: bool = False
+    gripper_threshold: float = 0.5
+    gripper_value_at_or_above: float = -1.0
+    gripper_value_below: float = 1.0
 
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {

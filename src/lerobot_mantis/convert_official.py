@@ -19,7 +19,9 @@ Key layout of the official model (``Mantis`` wraps ``self.model = MLLMInContext`
 The official code appends its 39 tokens after row 151936 in the order LAT, GAP, ACT, and so does the plugin, so
 the embedding matrix copies as is; its row count gives ``max_gap``. Checkpoints whose DVF modules were removed
 (as the official LIBERO wrapper does at load time) convert to ``use_dvf=false``. Action min/max come from an
-OpenVLA-style ``norm_stats.json`` entry, as in the official training and evaluation.
+OpenVLA-style ``norm_stats.json`` entry, as in the official training and evaluation. For ``libero_*`` entries the
+converted policy binarises the gripper as the official LIBERO wrapper does (``--no-binarize-gripper`` keeps it
+continuous, as the ALOHA wrapper does).
 """
 
 from __future__ import annotations
@@ -305,9 +307,19 @@ def main(argv: list[str] | None = None) -> int:
         type=Path,
         help="policy preset JSON applied over the paper defaults (e.g. configs/policy/mantis_base.json)",
     )
+    parser.add_argument(
+        "--binarize-gripper",
+        action=argparse.BooleanOptionalAction,
+        help="map the gripper dim to LIBERO's -1 (open) / +1 (close) after un-normalising "
+        "(default: on for libero_* unnorm keys, off otherwise)",
+    )
     args = parser.parse_args(argv)
 
     config = template_config(json.loads(args.preset.read_text()) if args.preset else {"dtype": "bfloat16"})
+    binarize = (
+        args.binarize_gripper if args.binarize_gripper is not None else args.unnorm_key.startswith("libero")
+    )
+    config = dataclasses.replace(config, binarize_gripper=binarize)
     cameras = dict(
         args.camera or [_camera("observation.images.image=512"), _camera("observation.images.image2=512")]
     )
@@ -316,7 +328,8 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"Wrote {args.output} (chunk {converted.chunk_size}, max_gap {converted.max_gap}, "
-        f"DVF head {'kept' if converted.use_dvf else 'absent'}). Evaluate with: "
+        f"DVF head {'kept' if converted.use_dvf else 'absent'}, gripper "
+        f"{'binarised' if converted.binarize_gripper else 'continuous'}). Evaluate with: "
         f"lerobot-eval --policy.path={args.output} ..."
     )
     return 0
