@@ -493,6 +493,25 @@ def held_out_action_error(checkpoint: Path, dataset_root: Path) -> dict:
     return {"action_mse": statistics.mean(errors), "frames": len(errors), "episodes": dataset.num_episodes}
 
 
+def constant_action_errors(dataset_root: Path, train_root: Path) -> dict:
+    """The held-out action error of two constant predictors, the scale that makes a policy's error readable:
+    always the zero action, and always the mean action of the training recording."""
+    import torch
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.utils.constants import ACTION
+
+    def actions(root: Path) -> torch.Tensor:
+        return torch.stack(
+            list(LeRobotDataset(f"local/{root.name}", root=root).hf_dataset.with_format("torch")[ACTION])
+        )
+
+    held_out, train_mean = actions(dataset_root), actions(train_root).mean(dim=0)
+    return {
+        "zero_action_mse": torch.mean(held_out**2).item(),
+        "training_mean_action_mse": torch.mean((held_out - train_mean) ** 2).item(),
+    }
+
+
 @dataclass
 class Harness:
     """Runs cells under `output`, reusing every dataset, training and evaluation that is already complete."""
@@ -645,18 +664,15 @@ class Harness:
         write_json(path, result)
         return result
 
-    def action_error(self, run: Run) -> dict:
-        """Held-out action error of the run's final checkpoint on a Fetch task, computed once."""
-        path = self.output / "action_error" / f"{run.task}__{run.name}__seed{run.seed}.json"
-        if (result := read_json(path)) is not None:
-            return result
-        root = self.dataset_root(run.task).with_name(f"{run.task}-heldout")
+    def held_out_dataset(self, task: str) -> Path:
+        """Record the held-out expert episodes of a Fetch task once, with the constant-predictor references."""
+        root = self.dataset_root(task).with_name(f"{task}-heldout")
         if not root.exists():
             from lerobot_mantis.record import record_dataset
 
-            tqdm.write(f"recording held-out {run.task} episodes")
+            tqdm.write(f"recording held-out {task} episodes")
             record_dataset(
-                run.task,
+                task,
                 HELD_OUT_EPISODES,
                 root,
                 seed=HELD_OUT_SEED,
@@ -664,10 +680,20 @@ class Harness:
                 wrist_size=FETCH_CAMERA_SIZE,
                 progress=False,
             )
+        reference = self.output / "baselines" / f"constant_actions-{task}.json"
+        if not reference.exists():
+            write_json(reference, {"task": task} | constant_action_errors(root, self.dataset_root(task)))
+        return root
+
+    def action_error(self, run: Run) -> dict:
+        """Held-out action error of the run's final checkpoint on a Fetch task, computed once."""
+        root = self.held_out_dataset(run.task)
+        path = self.output / "action_error" / f"{run.task}__{run.name}__seed{run.seed}.json"
+        if (result := read_json(path)) is not None:
+            return result
         tqdm.write(f"held-out action error of {run.task} {run.name} seed {run.seed}")
-        result = dataclasses.asdict(run) | held_out_action_error(
-            self.checkpoint(run, self.budget.steps), root
-        )
+        checkpoint = self.checkpoint(run, self.budget.steps)
+        result = dataclasses.asdict(run) | held_out_action_error(checkpoint, root)
         write_json(path, result)
         return result
 
@@ -842,10 +868,14 @@ def build_report(output: Path) -> dict:
 
     speed = [json.loads(p.read_text()) for p in sorted((output / "cells" / "speed").glob("*.json"))]
     baselines = [json.loads(p.read_text()) for p in sorted((output / "baselines").glob("do_nothing-*.json"))]
+    constants = [
+        json.loads(p.read_text()) for p in sorted((output / "baselines").glob("constant_actions-*.json"))
+    ]
     return {
         "budget": read_json(output / "budget.json"),
         "do_nothing": {b["task"]: b["success"] for b in baselines},
         "action_error": _action_error_rows(output),
+        "constant_action_error": {c["task"]: c for c in constants},
         "main": group("main", ("task", "policy")),
         "ablation": group("ablation", ("task", "variant")),
         "inference": group("inference", ("task", "inference_mode")),
@@ -978,6 +1008,12 @@ def render_markdown(report: dict) -> str:
             lines.append(
                 f"| {row['task']} | {POLICY_LABELS[row['policy']]} | {row['variant']} | "
                 f"{row['action_mse']:.4f}{spread} | {row['seeds']} |"
+            )
+        for task, constant in sorted(report.get("constant_action_error", {}).items()):
+            lines.append(f"| {task} | *always zero* | reference | {constant['zero_action_mse']:.4f} | – |")
+            lines.append(
+                f"| {task} | *always the training-mean action* | reference | "
+                f"{constant['training_mean_action_mse']:.4f} | – |"
             )
         lines.append("")
     if report["ablation"]:

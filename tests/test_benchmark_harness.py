@@ -257,5 +257,10 @@ def test_harness_end_to_end_on_a_micro_budget(tmp_path):
     assert error["policy"] == "mantis" and error["frames"] == harness.HELD_OUT_EPISODES * 50
     assert 0.0 < error["action_mse"] < 4.0  # actions live in [-1, 1]
     assert f"| FetchReach-v4 | Mantis-tiny | vanilla | {error['action_mse']:.4f} | 1 |" in markdown
+    constant = json.loads((output / "baselines" / "constant_actions-FetchReach-v4.json").read_text())
+    assert 0.0 < constant["training_mean_action_mse"] and 0.0 < constant["zero_action_mse"] <= 1.0
+    assert (
+        f"| FetchReach-v4 | *always zero* | reference | {constant['zero_action_mse']:.4f} | – |" in markdown
+    )
     assert harness.main(argv) == 0  # resumed: the finished cell is read back, not recomputed
     assert json.loads(result_path.read_text()) == result
