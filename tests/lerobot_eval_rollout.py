@@ -1,8 +1,35 @@
 """Run lerobot-eval's own `rollout` on a Fetch vector env with a plain-tensor policy and no policy processors."""
 
+import numpy as np
+import torch
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.scripts.lerobot_eval import rollout
+
+from lerobot_mantis.experts import make_expert
+
+
+class ScriptedExperts(torch.nn.Module):
+    """Test-only policy: one scripted expert per env; a subclass says where each expert's raw observation comes from."""
+
+    def __init__(self, task: str, n_envs: int):
+        super().__init__()
+        self.experts = [make_expert(task) for _ in range(n_envs)]
+        self.tasks_seen: list[list[str]] = []
+
+    def reset(self):
+        for expert in self.experts:
+            expert.reset()
+
+    def raw_observations(self, batch: dict) -> list[dict]:
+        raise NotImplementedError
+
+    def select_action(self, batch: dict) -> torch.Tensor:
+        self.tasks_seen.append(list(batch["task"]))
+        raws = self.raw_observations(batch)
+        return torch.from_numpy(
+            np.stack([expert(raw) for expert, raw in zip(self.experts, raws, strict=True)])
+        )
 
 
 def eval_rollout(env_cfg, vec_env, policy, seeds: list[int]) -> dict:

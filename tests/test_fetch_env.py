@@ -11,7 +11,7 @@ import pytest
 import torch
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
-from lerobot_eval_rollout import eval_rollout
+from lerobot_eval_rollout import ScriptedExperts, eval_rollout
 
 from lerobot_mantis.envs import (
     INSTRUCTION_SETS,
@@ -22,7 +22,6 @@ from lerobot_mantis.envs import (
     instruction_for,
     make_fetch_env,
 )
-from lerobot_mantis.experts import make_expert
 
 
 def _red_target_pixels(image: np.ndarray) -> int:
@@ -151,26 +150,12 @@ def test_vector_env_works_the_way_lerobot_eval_uses_it(use_async_envs):
         vec_env.close()
 
 
-class ExpertFromState(torch.nn.Module):
-    """Test-only policy: one scripted expert per env, fed from `observation.state` (Fetch observation + goal)."""
+class ExpertFromState(ScriptedExperts):
+    """Each env's expert fed from `observation.state` (Fetch observation + goal)."""
 
-    def __init__(self, task: str, n_envs: int):
-        super().__init__()
-        self.experts = [make_expert(task) for _ in range(n_envs)]
-        self.tasks_seen: list[list[str]] = []
-
-    def reset(self):
-        for expert in self.experts:
-            expert.reset()
-
-    def select_action(self, batch: dict) -> torch.Tensor:
-        self.tasks_seen.append(list(batch["task"]))
+    def raw_observations(self, batch: dict) -> list[dict]:
         states = batch["observation.state"].numpy()
-        actions = [
-            expert({"observation": state[:-3], "desired_goal": state[-3:]})
-            for expert, state in zip(self.experts, states, strict=True)
-        ]
-        return torch.from_numpy(np.stack(actions))
+        return [{"observation": state[:-3], "desired_goal": state[-3:]} for state in states]
 
 
 @pytest.mark.slow

@@ -7,10 +7,9 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
-import torch
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.datasets import LeRobotDataset
-from lerobot_eval_rollout import eval_rollout
+from lerobot_eval_rollout import ScriptedExperts, eval_rollout
 
 from lerobot_mantis.envs import MULTI_OBJECT_TASKS, STATE_DIMS, FetchEnv, make_fetch_env
 from lerobot_mantis.envs.instructions import (
@@ -275,25 +274,15 @@ def test_pixel_env_keeps_the_observation_contract_without_the_goal_in_the_state(
         env.close()
 
 
-class ExpertOnGroundTruth(torch.nn.Module):
-    """Test-only policy: each sub-env's scripted expert, fed from that env's raw ground-truth observation."""
+class ExpertOnGroundTruth(ScriptedExperts):
+    """Each sub-env's expert fed from that env's raw ground-truth observation."""
 
     def __init__(self, vec_env: gym.vector.SyncVectorEnv, task: str):
-        super().__init__()
+        super().__init__(task, len(vec_env.envs))
         self.vec_env = vec_env
-        self.experts = [make_expert(task) for _ in vec_env.envs]
-        self.tasks_seen: list[list[str]] = []
 
-    def reset(self):
-        for expert in self.experts:
-            expert.reset()
-
-    def select_action(self, batch: dict) -> torch.Tensor:
-        self.tasks_seen.append(list(batch["task"]))
-        raws = [env.last_raw_observation for env in self.vec_env.envs]
-        return torch.from_numpy(
-            np.stack([expert(raw) for expert, raw in zip(self.experts, raws, strict=True)])
-        )
+    def raw_observations(self, batch: dict) -> list[dict]:
+        return [env.last_raw_observation for env in self.vec_env.envs]
 
 
 @pytest.mark.slow
