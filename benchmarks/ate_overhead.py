@@ -1,8 +1,9 @@
 """Overhead of ATE's patch selection relative to one model query, on the tiny preset (CPU).
 
 ATE adds two costs to a step: the instruction -> primary-image attention probe inside each query (target patches)
-and, at every step, resizing the primary frame to the token grid, the dynamic patches against the previous frame,
-the overlap test and the top-k targets (`AdaptiveSchedule.due` + `record`). The probe is measured as the paired
+and, at every step, fitting the primary frame to the token grid, the dynamic patches against the previous frame,
+the overlap test and the top-k targets (`AdaptiveSchedule.due` + `record`). The frame comes already resized to the
+backbone's input size, as `select_action` resizes it once for both the backbone and the motion test. The probe is measured as the paired
 difference between backbone passes with and without it. For reference it also times the official route: eager
 attention in every layer with `output_attentions=True`.
 
@@ -46,7 +47,10 @@ def main() -> None:
     policy = MantisPolicy(tiny_config(inference_mode="adaptive")).eval()
     backbone = policy.backbone
     batch = inference_batch(batch_size=args.batch_size)
-    moved = dict(batch, **{k: v.flip(-1) for k, v in batch.items() if k.startswith("observation.images")})
+    primary_key = policy.config.camera_keys[0]
+    moved = dict(
+        batch, **{primary_key: policy._resize(batch[primary_key].flip(-1), policy.config.primary_image_size)}
+    )
     primary, wrist = policy._camera_inputs(batch)
     inputs = backbone.pack(primary, wrist, batch["task"], gap=policy.config.gap)
     schedule = policy.ate_schedule

@@ -233,6 +233,24 @@ def test_adaptive_gives_each_env_its_own_schedule_queries_and_counts(policy):
     assert log.shape == (6, 2) and log[:, 1].tolist() == [t % 4 == 0 for t in range(6)]
 
 
+def test_adaptive_that_queries_every_step_executes_the_temporal_ensemble_actions(policy):
+    # Both envs see a new frame every step and every changed patch is dynamic, so ATE queries at every step: its
+    # actions must then be exactly temporal ensembling's on the same frames, whatever resizing it does on the way.
+    batches = [inference_batch(batch_size=2, seed=10 + t) for t in range(5)]
+
+    def run(mode: str, **fields) -> list[torch.Tensor]:
+        use_mode(policy, mode, **fields)
+        return [
+            policy.select_action(b, generator=torch.Generator().manual_seed(t)) for t, b in enumerate(batches)
+        ]
+
+    ensembled = run("temporal_ensemble")
+    adaptive = run("adaptive", ate_dynamic_fraction=1.0)
+    assert policy.inference_counts.tolist() == [5, 5]
+    for a, b in zip(adaptive, ensembled, strict=True):
+        assert torch.equal(a, b)
+
+
 def test_reset_restores_a_fresh_state(policy):
     use_mode(policy, "adaptive", ate_dynamic_fraction=1.0)
     batches = moving_batches(3)

@@ -320,6 +320,7 @@ class MantisPolicy(PreTrainedPolicy):
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict, generator: torch.Generator | None = None) -> Tensor:
         """(B, chunk_size, action_dim) normalised actions; runs only the backbone and the action head."""
+        self._validate_batch(batch, training=False)
         return self._query(batch, generator)[0]
 
     def _query(
@@ -331,9 +332,8 @@ class MantisPolicy(PreTrainedPolicy):
     ) -> tuple[Tensor, Tensor | None]:
         """One model query: the action chunk and, with `attention`, the (B, Np) instruction -> primary-image
         attention that ATE's target patches come from. `envs` (B,) bool says which envs `batch` holds (None = all),
-        for the predicted-video latents."""
+        for the predicted-video latents. `batch` is validated by the caller."""
         self.eval()
-        self._validate_batch(batch, training=False)
         encoded = self._encode(batch, text_to_image_attention=attention)
         self.record_predicted_latents(encoded, envs)
         chunk = self.action_head.sample(
@@ -368,16 +368,21 @@ class MantisPolicy(PreTrainedPolicy):
         only the envs that are due are run through the model (a sub-batch), so each env's count is its own.
         """
         self.eval()
+        self._validate_batch(batch, training=False)
         mode = self.config.inference_mode
         if mode == "chunk":
             queried = not self._action_queue
             if queried:
-                chunk = self.predict_action_chunk(batch, generator=generator)[:, : self.config.n_action_steps]
+                chunk = self._query(batch, generator)[0][:, : self.config.n_action_steps]
                 self._action_queue.extend(chunk.transpose(0, 1))
             action = self._action_queue.popleft().float()
             self._count_queries(torch.full((action.shape[0],), queried))
             return action
         if mode == "adaptive":
+            # Resized once here: the motion test and the backbone both take it (`_resize` of a resized frame is a
+            # no-op).
+            primary_key = self.config.camera_keys[0]
+            batch = {**batch, primary_key: self._resize(batch[primary_key], self.config.primary_image_size)}
             frames, grid = self._token_frames(batch)
             due = self.ate_schedule.due(frames, grid)
         else:
