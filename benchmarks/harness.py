@@ -117,6 +117,9 @@ class Budget:
     speed_steps: int
     speed_repeats: int
     speed_sizes: tuple[str, ...] = ("benchmark", "default")  # keys of POLICY_ARGS
+    # The final checkpoint of every Fetch main cell again on this many scenes from EVAL_SEED (with the do-nothing
+    # floor on the same scenes), when more than eval_episodes: a tighter success estimate than the checkpoints'.
+    final_eval_episodes: int = 0
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -171,6 +174,7 @@ BUDGETS = {
         focus_task="FetchPickAndPlace-v4",
         speed_steps=5,
         speed_repeats=5,
+        final_eval_episodes=30,
     ),
     "full": Budget(
         "full",
@@ -614,14 +618,19 @@ class Harness:
             / "pretrained_model"
         )
 
-    def evaluate(self, cell: Cell, step: int) -> dict:
-        """Evaluate the run's checkpoint at `step` with lerobot-eval unless done before; return its summary."""
-        eval_dir = self.run_dir(cell.run) / "eval" / cell.eval_name / f"step{step:06d}"
+    def evaluate(self, cell: Cell, step: int, episodes: int | None = None) -> dict:
+        """Evaluate the run's checkpoint at `step` with lerobot-eval on `episodes` (default: the budget's) unless
+        done before; return its summary."""
+        default = (
+            self.budget.metaworld_eval_episodes if is_metaworld(cell.run.task) else self.budget.eval_episodes
+        )
+        n = default if episodes is None else episodes
+        name = f"step{step:06d}" if n == default else f"step{step:06d}-{n}episodes"
+        eval_dir = self.run_dir(cell.run) / "eval" / cell.eval_name / name
         if (summary := read_json(eval_dir.with_suffix(".json"))) is not None:
             return summary | {"reused": True}
         shutil.rmtree(eval_dir, ignore_errors=True)
         eval_dir.parent.mkdir(parents=True, exist_ok=True)
-        n = self.budget.metaworld_eval_episodes if is_metaworld(cell.run.task) else self.budget.eval_episodes
         mode_args = [f"--policy.inference_mode={cell.inference_mode}"] if cell.inference_mode else []
         args = [
             f"--policy.path={self.checkpoint(cell.run, step)}",
@@ -655,12 +664,38 @@ class Harness:
         for step in steps[:-1]:
             shutil.rmtree(self.checkpoint(run, step).parent)
 
-    def do_nothing(self, task: str) -> dict:
-        """The do-nothing floor of a Fetch task on the evaluation seeds, computed once (see do_nothing_success)."""
-        path = self.output / "baselines" / f"do_nothing-{task}.json"
+    def do_nothing(self, task: str, final: bool = False) -> dict:
+        """The do-nothing floor of a Fetch task on the evaluation seeds (`final`: those of the final evaluation),
+        computed once (see do_nothing_success)."""
+        folder, episodes = (
+            (self.output / "final", self.budget.final_eval_episodes)
+            if final
+            else (self.output / "baselines", self.budget.eval_episodes)
+        )
+        path = folder / f"do_nothing-{task}.json"
         if (result := read_json(path)) is not None:
             return result
-        result = do_nothing_success(task, range(EVAL_SEED, EVAL_SEED + self.budget.eval_episodes))
+        result = do_nothing_success(task, range(EVAL_SEED, EVAL_SEED + episodes))
+        write_json(path, result)
+        return result
+
+    def final_path(self, cell: Cell) -> Path:
+        return self.output / "final" / "cells" / f"{cell.id}.json"
+
+    def final_evaluation(self, cell: Cell) -> dict:
+        """A finished Fetch main cell's final checkpoint on `final_eval_episodes` scenes, next to the do-nothing
+        floor of the same scenes; computed once."""
+        path = self.final_path(cell)
+        if (result := read_json(path)) is not None:
+            return result
+        summary = self.evaluate(cell, self.budget.steps, episodes=self.budget.final_eval_episodes)
+        result = cell.describe() | {
+            "id": cell.id,
+            "step": self.budget.steps,
+            "success": summary["success"],
+            "n_episodes": summary["n_episodes"],
+            "do_nothing": self.do_nothing(cell.run.task, final=True)["success"],
+        }
         write_json(path, result)
         return result
 
@@ -875,6 +910,7 @@ def build_report(output: Path) -> dict:
         "budget": read_json(output / "budget.json"),
         "do_nothing": {b["task"]: b["success"] for b in baselines},
         "action_error": _action_error_rows(output),
+        "final": _final_rows(output),
         "constant_action_error": {c["task"]: c for c in constants},
         "main": group("main", ("task", "policy")),
         "ablation": group("ablation", ("task", "variant")),
@@ -917,6 +953,31 @@ def _action_error_rows(output: Path) -> list[dict]:
     return rows
 
 
+def _final_rows(output: Path) -> list[dict]:
+    """Final-checkpoint success per (task, policy) on the final evaluation's scenes: mean and std over seeds, with
+    the do-nothing floor of those scenes."""
+    groups: dict[tuple, list[dict]] = {}
+    for path in sorted((output / "final" / "cells").glob("*.json")):
+        result = json.loads(path.read_text())
+        groups.setdefault((result["task"], result["policy"]), []).append(result)
+    rows = []
+    for (task, policy), members in groups.items():
+        success, success_std = mean_std([m["success"] for m in members])
+        rows.append(
+            {
+                "task": task,
+                "policy": policy,
+                "success": success,
+                "success_std": success_std,
+                "seeds": sorted(m["seed"] for m in members),
+                "n_episodes": members[0]["n_episodes"],
+                "step": members[0]["step"],
+                "do_nothing": members[0]["do_nothing"],
+            }
+        )
+    return rows
+
+
 def _mean_or_none(values: list[float | None]) -> float | None:
     present = [v for v in values if v is not None]
     return statistics.mean(present) if present else None
@@ -943,6 +1004,34 @@ def _num(value: float | None, fmt: str) -> str:
 def _step_time(row: dict) -> str:
     params = f" ({row['params_m']:.1f} M)" if row["params_m"] is not None else ""
     return _num(row["train_step_s"], ".3f") + params
+
+
+def _final_table(rows: list[dict]) -> list[str]:
+    """The final evaluation's markdown lines: success % (scenes solved) per task and policy, and the floor."""
+    if not rows:
+        return []
+    n = rows[0]["n_episodes"]
+    policies = [p for p in POLICIES if any(r["policy"] == p for r in rows)]
+    cell = {(r["task"], r["policy"]): r for r in rows}
+
+    def entry(row: dict) -> str:
+        solved = f" ({round(row['success'] * n / 100)}/{n})" if len(row["seeds"]) == 1 else ""
+        return _pct(row) + solved
+
+    lines = [
+        "",
+        f"### Final checkpoints (step {rows[0]['step']}) on {n} evaluation scenes (seeds {EVAL_SEED}-{EVAL_SEED + n - 1})",
+        "",
+        "| task | " + " | ".join(POLICY_LABELS[p] for p in policies) + " | do nothing (zero actions) |",
+        "|---|" + "---|" * (len(policies) + 1),
+    ]
+    for task in dict.fromkeys(r["task"] for r in rows):
+        entries = [entry(cell[(task, p)]) if (task, p) in cell else "–" for p in policies]
+        floor = next(r["do_nothing"] for r in rows if r["task"] == task)
+        lines.append(
+            f"| {task} | " + " | ".join(entries) + f" | {floor:.1f} ({round(floor * n / 100)}/{n}) |"
+        )
+    return lines
 
 
 def render_markdown(report: dict) -> str:
@@ -983,6 +1072,7 @@ def render_markdown(report: dict) -> str:
                 "*do nothing*: a policy that never moves, on the same evaluation scenes; a success rate at this "
                 "floor means the policy solved only scenes that start solved.",
             ]
+        lines += _final_table(report.get("final", []))
         lines += ["", "### Train step time in s (total parameters), from the lerobot-train logs", ""]
         lines += ["| task | " + " | ".join(POLICY_LABELS[p] for p in policies) + " |"]
         lines += ["|---|" + "---|" * len(policies)]
@@ -1216,6 +1306,7 @@ def resolve_budget(args: argparse.Namespace) -> Budget:
         "metaworld_tasks": args.metaworld_tasks,
         "focus_task": args.focus_task,
         "convergence_points": args.convergence_points,
+        "final_eval_episodes": args.final_eval_episodes,
     }
     return dataclasses.replace(BUDGETS[args.budget], **{k: v for k, v in overrides.items() if v is not None})
 
@@ -1242,6 +1333,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--metaworld-eval-episodes", type=int, help="per Meta-World cell")
     parser.add_argument("--seeds", type=_tuple(int), help="e.g. 0,1,2")
     parser.add_argument("--convergence-points", type=int, help="checkpoints evaluated per main cell")
+    parser.add_argument(
+        "--final-eval-episodes",
+        type=int,
+        help="Fetch main cells: the final checkpoint again on this many scenes (0: none)",
+    )
     parser.add_argument("--ablation-seeds", type=_tuple(int))
     parser.add_argument("--fetch-tasks", type=_tuple(str), help="comma-separated; '' for none")
     parser.add_argument(
@@ -1312,10 +1408,18 @@ def main(argv: list[str] | None = None) -> int:
             except (RuntimeError, subprocess.SubprocessError) as error:
                 failures.append(f"{cell.suite}/{cell.id}: {error}")
                 tqdm.write(f"FAILED {failures[-1]}")
-        for task in dict.fromkeys(
-            c.run.task for c in cells if c.suite == "main" and not is_metaworld(c.run.task)
-        ):
+        fetch_main = [c for c in cells if c.suite == "main" and not is_metaworld(c.run.task)]
+        for task in dict.fromkeys(c.run.task for c in fetch_main):
             harness.do_nothing(task)
+        if budget.final_eval_episodes > budget.eval_episodes:
+            for cell in tqdm(
+                [c for c in fetch_main if harness.cell_path(c).exists()], desc="final evaluations"
+            ):
+                try:
+                    harness.final_evaluation(cell)
+                except (RuntimeError, subprocess.SubprocessError) as error:
+                    failures.append(f"final/{cell.id}: {error}")
+                    tqdm.write(f"FAILED {failures[-1]}")
         trained = [c.run for c in cells if c.suite in ("main", "ablation") and not is_metaworld(c.run.task)]
         for run in dict.fromkeys(trained):
             if harness.cell_path(next(c for c in cells if c.run == run)).exists():

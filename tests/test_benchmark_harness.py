@@ -166,6 +166,26 @@ def test_do_nothing_floor_is_stored_once_and_shown_next_to_the_policies(tmp_path
     assert "success_per_task.png" in {p.name for p in plots}
 
 
+def test_final_evaluation_reuses_its_own_episodes_and_is_shown_with_its_floor(tmp_path):
+    budget = dataclasses.replace(SMOKE, final_eval_episodes=30)
+    out = no_bin_harness(tmp_path, budget)
+    cell = Cell("main", Run("act", "FetchPush-v4", 0), convergence=True)
+    store_cell(tmp_path, out, cell, [10.0])
+    # The wider evaluation has its own folder, so the checkpoint's budget-sized evaluation is not taken for it.
+    eval_dir = out.run_dir(cell.run) / "eval" / cell.eval_name / f"step{SMOKE.steps:06d}-30episodes"
+    summary = {"step": SMOKE.steps, "wall_s": 1.0, **harness.read_eval(write_eval_info(eval_dir, 40.0, 30))}
+    harness.write_json(eval_dir.with_suffix(".json"), summary)
+    floor = {"task": "FetchPush-v4", "seeds": list(range(1000, 1030)), "solved": [True] + [False] * 29}
+    harness.write_json(out.output / "final" / "do_nothing-FetchPush-v4.json", floor | {"success": 100 / 30})
+    result = out.final_evaluation(cell)  # no lerobot-eval here: both are read back
+    assert result["success"] == 40.0 and result["n_episodes"] == 30 and result["do_nothing"] == 100 / 30
+    assert out.final_path(cell).exists()
+    markdown, _ = harness.write_report(out.output)
+    assert "### Final checkpoints (step 10) on 30 evaluation scenes (seeds 1000-1029)" in markdown
+    assert "| FetchPush-v4 | 40.0 (12/30) | 3.3 (1/30) |" in markdown
+    assert "| FetchPush-v4 | 10.0 |" in markdown  # the per-checkpoint table keeps the budget's episodes
+
+
 def test_every_policy_trains_on_the_same_data_steps_and_seed(tmp_path):
     budget = BUDGETS["quick"]
     root = tmp_path / "datasets" / "FetchPush-v4"
@@ -242,6 +262,7 @@ def test_harness_end_to_end_on_a_micro_budget(tmp_path):
         "--steps=2",
         "--batch-size=2",
         "--eval-episodes=1",
+        "--final-eval-episodes=2",
         f"--output={output}",
     ]
     assert harness.main(argv) == 0
@@ -262,5 +283,9 @@ def test_harness_end_to_end_on_a_micro_budget(tmp_path):
     assert (
         f"| FetchReach-v4 | *always zero* | reference | {constant['zero_action_mse']:.4f} | – |" in markdown
     )
+    (final_path,) = (output / "final" / "cells").glob("*.json")
+    final = json.loads(final_path.read_text())
+    assert final["n_episodes"] == 2 and final["step"] == 2
+    assert "on 2 evaluation scenes (seeds 1000-1001)" in markdown
     assert harness.main(argv) == 0  # resumed: the finished cell is read back, not recomputed
     assert json.loads(result_path.read_text()) == result
