@@ -368,16 +368,17 @@ class MantisPolicy(PreTrainedPolicy):
         only the envs that are due are run through the model (a sub-batch), so each env's count is its own.
         """
         self.eval()
-        self._validate_batch(batch, training=False)
         mode = self.config.inference_mode
         if mode == "chunk":
             queried = not self._action_queue
             if queried:
-                chunk = self._query(batch, generator)[0][:, : self.config.n_action_steps]
+                chunk = self.predict_action_chunk(batch, generator=generator)[:, : self.config.n_action_steps]
                 self._action_queue.extend(chunk.transpose(0, 1))
             action = self._action_queue.popleft().float()
             self._count_queries(torch.full((action.shape[0],), queried))
             return action
+        # Both ensembling modes read the observation at every step, chunking only when it queries.
+        self._validate_batch(batch, training=False)
         if mode == "adaptive":
             # Resized once here: the motion test and the backbone both take it (`_resize` of a resized frame is a
             # no-op).
