@@ -27,7 +27,9 @@ datasets/, runs/<task>/<policy>-<variant>/seed<k>/ (train log, loss curve, check
 """
 
 import argparse
+import contextlib
 import dataclasses
+import fcntl
 import json
 import os
 import platform
@@ -36,6 +38,7 @@ import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +54,9 @@ EVAL_SEED = 1000  # lerobot-eval's default start seed, the same for every cell
 # Expert episodes for the held-out action error: seeds disjoint from the recordings (0..) and the evaluations (1000..).
 HELD_OUT_SEED = 5000
 HELD_OUT_EPISODES = 5
+# One lerobot-eval on Meta-World (5 envs × 500 steps of 480² frames) reaches ≈12 GB of RSS: two at once exhaust a
+# 24 GB machine, so harness processes sharing a machine take turns through this lock.
+METAWORLD_EVAL_LOCK = Path(tempfile.gettempdir()) / "lerobot_mantis-metaworld-eval.lock"
 FETCH_CAMERA_SIZE = 128  # front and wrist alike: Diffusion Policy needs every camera at the same shape
 POLICIES = ("mantis", "act", "diffusion")
 POLICY_LABELS = {"mantis": "Mantis-tiny", "act": "ACT", "diffusion": "Diffusion Policy"}
@@ -350,6 +356,22 @@ def train_args(
     ]
 
 
+@contextlib.contextmanager
+def exclusive(lock_path: Path, waiting_message: str):
+    """Run the block while holding an exclusive lock on `lock_path`, which every process on the machine shares."""
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(lock_path, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            tqdm.write(waiting_message)
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def read_json(path: Path) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
@@ -526,6 +548,7 @@ class Harness:
     language_data: Path | None = None
     keep_checkpoints: bool = False
     echo: bool = False
+    metaworld_eval_lock: Path = METAWORLD_EVAL_LOCK
 
     def cell_path(self, cell: Cell) -> Path:
         return self.output / "cells" / cell.suite / f"{cell.id}.json"
@@ -642,11 +665,20 @@ class Harness:
             f"--seed={EVAL_SEED}",
             f"--output_dir={eval_dir}",
         ]
-        tqdm.write(f"evaluating {cell.id} at step {step}")
-        start = time.perf_counter()
         command = [*self.eval_command(cell.run.policy), *args]
-        cpu = run_logged(command, eval_dir.with_suffix(".log"), cwd=REPO, echo=self.echo)
-        summary = {"step": step, "wall_s": time.perf_counter() - start, "cpu_s": cpu, **read_eval(eval_dir)}
+        turn = (
+            exclusive(
+                self.metaworld_eval_lock, f"{cell.id}: waiting for another Meta-World evaluation to end"
+            )
+            if is_metaworld(cell.run.task)
+            else contextlib.nullcontext()
+        )
+        with turn:
+            tqdm.write(f"evaluating {cell.id} at step {step}")
+            start = time.perf_counter()
+            cpu = run_logged(command, eval_dir.with_suffix(".log"), cwd=REPO, echo=self.echo)
+            wall = time.perf_counter() - start
+        summary = {"step": step, "wall_s": wall, "cpu_s": cpu, **read_eval(eval_dir)}
         write_json(eval_dir.with_suffix(".json"), summary)
         return summary
 

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -67,6 +68,11 @@ def store_cell(tmp_path: Path, out: Harness, cell: Cell, successes: list[float],
     return json.loads(out.cell_path(cell).read_text())
 
 
+def add_checkpoint(out: Harness, run: Run, step: int) -> None:
+    """An (empty) checkpoint folder in lerobot-train's layout, enough for the harness to plan its evaluation."""
+    (out.run_dir(run) / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model").mkdir(parents=True)
+
+
 def test_finished_cell_is_not_recomputed(tmp_path):
     out = no_bin_harness(tmp_path)
     cell = Cell("main", Run("act", "FetchPush-v4", 0), convergence=True)
@@ -103,6 +109,38 @@ def test_finished_training_and_evaluation_are_reused(tmp_path):
     assert result["train"]["step_s"] == 0.5 and result["train"]["reused"]
     # The cell did neither itself, so its own time excludes them (they count in the cell that ran them).
     assert result["wall_s"] == {"record": 0.0, "train": 0.0, "eval": 0.0, "cell": result["wall_s"]["cell"]}
+
+
+def test_a_metaworld_evaluation_waits_for_the_one_in_progress(tmp_path, capsys):
+    out = dataclasses.replace(no_bin_harness(tmp_path), metaworld_eval_lock=tmp_path / "eval.lock")
+    cell = Cell("main", Run("act", "button-press-v3", 0))
+    add_checkpoint(out, cell.run, SMOKE.steps)
+    eval_log = out.run_dir(cell.run) / "eval" / cell.eval_name / f"step{SMOKE.steps:06d}.log"
+    raised = []
+
+    def evaluate():
+        try:
+            out.evaluate(cell, SMOKE.steps)
+        except FileNotFoundError as error:  # the lerobot-eval of no_bin_harness does not exist
+            raised.append(error)
+
+    with harness.exclusive(out.metaworld_eval_lock, "held by another evaluation"):
+        waiter = threading.Thread(target=evaluate)
+        waiter.start()
+        waiter.join(timeout=1.0)
+        assert waiter.is_alive() and not eval_log.exists()
+    waiter.join(timeout=10.0)
+    assert not waiter.is_alive() and eval_log.exists() and raised
+    assert "waiting for another Meta-World evaluation" in capsys.readouterr().out
+
+
+def test_fetch_evaluations_do_not_wait_for_metaworld_ones(tmp_path):
+    out = dataclasses.replace(no_bin_harness(tmp_path), metaworld_eval_lock=tmp_path / "eval.lock")
+    cell = Cell("main", Run("act", "FetchPush-v4", 0))
+    add_checkpoint(out, cell.run, SMOKE.steps)
+    with harness.exclusive(out.metaworld_eval_lock, "held by a Meta-World evaluation"):
+        with pytest.raises(FileNotFoundError, match="lerobot-eval"):
+            out.evaluate(cell, SMOKE.steps)
 
 
 def test_tables_are_built_from_the_cell_jsons(tmp_path):
