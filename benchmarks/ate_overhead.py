@@ -3,9 +3,9 @@
 ATE adds two costs to a step: the instruction -> primary-image attention probe inside each query (target patches)
 and, at every step, fitting the primary frame to the token grid, the dynamic patches against the previous frame,
 the overlap test and the top-k targets (`AdaptiveSchedule.due` + `record`). The frame comes already resized to the
-backbone's input size, as `select_action` resizes it once for both the backbone and the motion test. The probe is measured as the paired
-difference between backbone passes with and without it. For reference it also times the official route: eager
-attention in every layer with `output_attentions=True`.
+backbone's input size, as `select_action` resizes it once for both the backbone and the motion test. The probe is
+measured as the paired difference between backbone passes with and without it. For reference it also times the
+official route: eager attention in every layer with `output_attentions=True`.
 
 The variants run interleaved and are timed in process CPU time, so load from other processes on a shared machine
 skews them alike; medians over the repetitions.

@@ -29,7 +29,6 @@ datasets/, runs/<task>/<policy>-<variant>/seed<k>/ (train log, loss curve, check
 import argparse
 import contextlib
 import dataclasses
-import fcntl
 import json
 import os
 import platform
@@ -43,6 +42,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from filelock import FileLock, Timeout
 from tqdm import tqdm
 
 from lerobot_mantis.cli_runs import parse_train_log, plot_losses, run_logged
@@ -54,7 +54,7 @@ EVAL_SEED = 1000  # lerobot-eval's default start seed, the same for every cell
 # Expert episodes for the held-out action error: seeds disjoint from the recordings (0..) and the evaluations (1000..).
 HELD_OUT_SEED = 5000
 HELD_OUT_EPISODES = 5
-# One lerobot-eval on Meta-World (5 envs × 500 steps of 480² frames) reaches ≈12 GB of RSS: two at once exhaust a
+# One lerobot-eval on Meta-World (5 envs × 500 steps of 480² frames) reaches 5-14 GB of RSS: two at once exhaust a
 # 24 GB machine, so harness processes sharing a machine take turns through this lock.
 METAWORLD_EVAL_LOCK = Path(tempfile.gettempdir()) / "lerobot_mantis-metaworld-eval.lock"
 FETCH_CAMERA_SIZE = 128  # front and wrist alike: Diffusion Policy needs every camera at the same shape
@@ -360,16 +360,16 @@ def train_args(
 def exclusive(lock_path: Path, waiting_message: str):
     """Run the block while holding an exclusive lock on `lock_path`, which every process on the machine shares."""
     lock_path.parent.mkdir(parents=True, exist_ok=True)
-    with open(lock_path, "a") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            tqdm.write(waiting_message)
-            fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
+    lock = FileLock(lock_path, preserve_lock_file=True)
+    try:
+        lock.acquire(blocking=False)
+    except Timeout:
+        tqdm.write(waiting_message)
+        lock.acquire()
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 def read_json(path: Path) -> dict | None:
