@@ -1379,6 +1379,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--language-data", type=Path, help="conversations for language supervision (instructions suite)"
     )
+    parser.add_argument(
+        "--metaworld-eval-lock",
+        type=Path,
+        default=METAWORLD_EVAL_LOCK,
+        help="processes naming the same lock file run their Meta-World evaluations one at a time (default: "
+        "%(default)s); a Mantis-only process may take its own file, its ≈ 5 GB evaluation fits beside an "
+        "ACT / DP one (10-14 GB) in 24 GB",
+    )
     parser.add_argument("--keep-checkpoints", action="store_true", help="keep the intermediate checkpoints")
     parser.add_argument("--echo", action="store_true", help="stream the CLIs' output to the console")
     parser.add_argument(
@@ -1412,6 +1420,7 @@ def main(argv: list[str] | None = None) -> int:
         language_data=args.language_data,
         keep_checkpoints=args.keep_checkpoints,
         echo=args.echo,
+        metaworld_eval_lock=args.metaworld_eval_lock,
     )
     if args.speed_probe:
         spec = json.loads(args.speed_probe)
