@@ -45,7 +45,7 @@ from pathlib import Path
 from filelock import FileLock, Timeout
 from tqdm import tqdm
 
-from lerobot_mantis.cli_runs import parse_train_log, plot_losses, run_logged
+from lerobot_mantis.cli_runs import EVALUATION_ENV, parse_train_log, plot_losses, run_logged
 from lerobot_mantis.metaworld_record import BENCHMARK_TASKS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -676,7 +676,9 @@ class Harness:
         with turn:
             tqdm.write(f"evaluating {cell.id} at step {step}")
             start = time.perf_counter()
-            cpu = run_logged(command, eval_dir.with_suffix(".log"), cwd=REPO, echo=self.echo)
+            cpu = run_logged(
+                command, eval_dir.with_suffix(".log"), cwd=REPO, echo=self.echo, env=EVALUATION_ENV
+            )
             wall = time.perf_counter() - start
         summary = {"step": step, "wall_s": wall, "cpu_s": cpu, **read_eval(eval_dir)}
         write_json(eval_dir.with_suffix(".json"), summary)

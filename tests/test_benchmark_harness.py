@@ -143,6 +143,26 @@ def test_fetch_evaluations_do_not_wait_for_metaworld_ones(tmp_path):
             out.evaluate(cell, SMOKE.steps)
 
 
+def test_an_evaluation_on_its_own_lock_file_does_not_wait(tmp_path):
+    own_lock = harness.parse_args(["--metaworld-eval-lock", str(tmp_path / "own.lock")]).metaworld_eval_lock
+    out = dataclasses.replace(no_bin_harness(tmp_path), metaworld_eval_lock=own_lock)
+    cell = Cell("main", Run("act", "button-press-v3", 0))
+    add_checkpoint(out, cell.run, SMOKE.steps)
+    ran_while_held = []
+
+    def evaluate():
+        with pytest.raises(FileNotFoundError, match="lerobot-eval"):  # no_bin_harness has no lerobot-eval
+            out.evaluate(cell, SMOKE.steps)
+        ran_while_held.append(True)
+
+    with harness.exclusive(tmp_path / "shared.lock", "held by an evaluation on the shared lock"):
+        evaluation = threading.Thread(target=evaluate)
+        evaluation.start()
+        evaluation.join(timeout=10.0)
+        assert ran_while_held == [True]
+    evaluation.join()
+
+
 def test_tables_are_built_from_the_cell_jsons(tmp_path):
     out = no_bin_harness(tmp_path)
     for seed, successes in ((0, [0.0, 40.0]), (1, [20.0, 60.0])):

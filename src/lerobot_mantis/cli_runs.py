@@ -22,8 +22,21 @@ def lerobot_env() -> dict[str, str]:
     }
 
 
-def run_logged(command: list[str], log_path: Path, cwd: Path | None = None, echo: bool = True) -> float:
-    """Run a CLI, writing its output to `log_path` (and the console when `echo`); fail loudly on a non-zero exit.
+# glibc raises its mmap threshold after each large free, so the frame-sized buffers lerobot-eval allocates every step
+# end up carved from the heap, which fragments: a Meta-World ACT evaluation grew by ≈ 0.3 GB a minute (5.9 GB after
+# 9 CPU-min). Fixed 1 MB thresholds hand such buffers back to the OS (2.9 GB after the same 9 CPU-min).
+EVALUATION_ENV = {"MALLOC_MMAP_THRESHOLD_": "1048576", "MALLOC_TRIM_THRESHOLD_": "1048576"}
+
+
+def run_logged(
+    command: list[str],
+    log_path: Path,
+    cwd: Path | None = None,
+    echo: bool = True,
+    env: dict[str, str] | None = None,
+) -> float:
+    """Run a CLI (in `lerobot_env()` plus `env`), writing its output to `log_path` (and the console when `echo`);
+    fail loudly on a non-zero exit.
 
     Returns the CPU seconds (user + system) the command used."""
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -32,7 +45,12 @@ def run_logged(command: list[str], log_path: Path, cwd: Path | None = None, echo
     with (
         open(log_path, "w") as log,
         subprocess.Popen(
-            command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=lerobot_env(), cwd=cwd
+            command,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=lerobot_env() | (env or {}),
+            cwd=cwd,
         ) as process,
     ):
         log.write("$ " + " ".join(command) + "\n")
