@@ -54,9 +54,9 @@ EVAL_SEED = 1000  # lerobot-eval's default start seed, the same for every cell
 # Expert episodes for the held-out action error: seeds disjoint from the recordings (0..) and the evaluations (1000..).
 HELD_OUT_SEED = 5000
 HELD_OUT_EPISODES = 5
-# One lerobot-eval on Meta-World (5 envs × 500 steps of 480² frames) peaks at ≈ 6 GB of RSS for each of the three
-# policies with EVALUATION_ENV (10-14 GB for ACT / DP without it), so by default harness processes on one machine take turns
-# through this lock.
+# One lerobot-eval on Meta-World (5 envs × 500 steps of 480² frames) peaks at ≈ 6 GB of RSS for each of the
+# three policies with EVALUATION_ENV (10-14 GB for ACT / DP without it), so by default harness processes on
+# one machine take turns through this lock.
 METAWORLD_EVAL_LOCK = Path(tempfile.gettempdir()) / "lerobot_mantis-metaworld-eval.lock"
 FETCH_CAMERA_SIZE = 128  # front and wrist alike: Diffusion Policy needs every camera at the same shape
 POLICIES = ("mantis", "act", "diffusion")
