@@ -90,7 +90,10 @@ def main(argv: list[str] | None = None) -> None:
                 args.steps,
             ),
             "action head loss (DiT)": timed(
-                lambda: policy.action_head.loss(encoded.action_states, batch[ACTION]), args.steps
+                lambda: policy.action_head.loss(
+                    encoded.action_states, batch[ACTION], visual=policy._action_visual(encoded)
+                ),
+                args.steps,
             ),
         }
 

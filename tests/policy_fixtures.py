@@ -56,3 +56,7 @@ def inference_batch(batch_size: int = 2, seed: int = 1) -> dict:
         "task": ["push the block to the red target"] * batch_size,
         ACTION: None,
     }
+
+
+# The collapse watch every training step logs next to its losses.
+SPREADS = ("spread_act", "spread_visual")

@@ -209,3 +209,50 @@ def test_overfits_a_fixed_batch():
     head.eval()
     error = F.mse_loss(head.sample(condition, generator=gen(1)), actions)
     assert error < 0.1 * actions.var()
+
+
+def test_visual_skip_tokens_are_prefix_tokens_that_change_the_chunk():
+    head = randomize_output_layer(tiny_head(num_visual_tokens=3))
+    condition, actions = batch(2)
+    visual = torch.randn(2, 3, COND_DIM, generator=gen(7))
+    assert head.pos_embed.shape == (N_COND + 3 + CHUNK, HIDDEN)
+    sampled = head.sample(condition, visual=visual, generator=gen())
+    moved = head.sample(condition, visual=visual.roll(1, 0), generator=gen())
+    assert not torch.allclose(sampled, moved)
+    assert torch.isfinite(head.loss(condition, actions, visual=visual, generator=gen()))
+    for wrong in (None, visual[:, :2]):
+        try:
+            head.sample(condition, visual=wrong, generator=gen())
+        except ValueError as err:
+            assert "visual must be (B, 3, 16)" in str(err)
+        else:
+            raise AssertionError(f"visual of shape {None if wrong is None else wrong.shape} was accepted")
+
+
+def test_sample_prediction_regresses_the_clean_chunk():
+    # At initialisation the zero output layer predicts 0 everywhere, so the loss is the mean square of the target:
+    # the clean actions for "sample", the drawn noise (mean square ≈ 1) for "epsilon".
+    condition, actions = batch(4)
+    sample_loss = tiny_head(prediction_type="sample").loss(condition, actions, generator=gen())
+    assert torch.allclose(sample_loss, actions.pow(2).mean())
+    epsilon_loss = tiny_head().loss(condition, actions, generator=gen())
+    assert not torch.allclose(epsilon_loss, actions.pow(2).mean())
+    try:
+        tiny_head(prediction_type="v_prediction")
+    except ValueError as err:
+        assert "prediction_type must be one of ('epsilon', 'sample')" in str(err)
+    else:
+        raise AssertionError("an unknown prediction_type was accepted")
+
+
+def test_clip_sample_keeps_every_sampled_action_in_the_normalised_range():
+    condition, _ = batch(8)
+    for prediction_type in ("epsilon", "sample"):
+        kwargs = dict(prediction_type=prediction_type)
+        with torch.no_grad():
+            free = randomize_output_layer(tiny_head(**kwargs))
+            free.final_proj.weight.mul_(8)
+            clipped = randomize_output_layer(tiny_head(clip_sample=True, **kwargs))
+            clipped.final_proj.weight.mul_(8)
+        assert free.sample(condition, generator=gen()).abs().max() > 1.0, prediction_type
+        assert clipped.sample(condition, generator=gen()).abs().max() <= 1.0, prediction_type

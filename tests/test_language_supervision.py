@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
-from policy_fixtures import tiny_config, train_batch
+from policy_fixtures import SPREADS, tiny_config, train_batch
 
 from lerobot_mantis.backbone import MantisBackbone
 from lerobot_mantis.language_data import IGNORE_INDEX, ConversationDataset, assistant_labels
@@ -190,7 +190,7 @@ def test_stage3_loss_mixes_all_three_parts_with_one_conversation_per_robot_sampl
         lambda _, args, kwargs: language_batches.append(kwargs["input_ids"].shape[0]), with_kwargs=True
     )
     loss, parts = policy.forward(train_batch(policy.config, batch_size=3))
-    assert set(parts) == {"loss_action", "loss_dvf", "loss_lang"}
+    assert set(parts) == {"loss_action", "loss_dvf", "loss_lang", *SPREADS}
     assert all(isinstance(v, float) for v in parts.values())
     expected = parts["loss_action"] + 0.1 * parts["loss_dvf"] + 0.005 * parts["loss_lang"]
     assert loss.item() == pytest.approx(expected, rel=1e-5)

@@ -9,11 +9,12 @@ import sys
 import pytest
 import torch
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
-from lerobot.utils.constants import ACTION
-from policy_fixtures import FRONT, WRIST, inference_batch, tiny_config, train_batch
+from lerobot.utils.constants import ACTION, OBS_STATE
+from policy_fixtures import FRONT, SPREADS, WRIST, inference_batch, tiny_config, train_batch
 
 from lerobot_mantis.configuration_mantis import MantisConfig
 from lerobot_mantis.modeling_mantis import MantisPolicy
+from lerobot_mantis.processor_mantis import make_mantis_pre_post_processors
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +39,7 @@ def test_forward_returns_both_loss_parts_and_keeps_batch(policy):
     before = copy.deepcopy(batch)
     loss, parts = seeded_loss(policy, batch)
     assert loss.ndim == 0 and torch.isfinite(loss) and loss.requires_grad
-    assert set(parts) == {"loss_action", "loss_dvf"}
+    assert set(parts) == {"loss_action", "loss_dvf", *SPREADS}
     assert all(isinstance(v, float) for v in parts.values())
     expected = (
         policy.config.action_loss_weight * parts["loss_action"]
@@ -136,7 +137,7 @@ def test_no_dvf_builds_no_dvf_modules_and_loads_no_future_frames():
     assert not any(k.startswith("dvf_head") for k in policy.state_dict())
     assert policy.config.observation_delta_indices is None
     loss, parts = seeded_loss(policy, train_batch(policy.config))
-    assert set(parts) == {"loss_action"} and torch.isfinite(loss)
+    assert set(parts) == {"loss_action", *SPREADS} and torch.isfinite(loss)
 
 
 def test_tiny_batch_overfits():
@@ -257,3 +258,37 @@ def test_pretrained_backbone_offline_points_to_the_tiny_preset(monkeypatch, tmp_
     config = tiny_config(vlm_config=None, vlm_name="Qwen/Qwen2.5-VL-3B-Instruct", base_vocab_size=None)
     with pytest.raises(OSError, match="mantis_tiny.json"):
         MantisPolicy(config)
+
+
+def test_new_meta_query_rows_are_distinct_without_mean_resizing():
+    def largest_distance(mean_resizing: bool) -> float:
+        torch.manual_seed(0)
+        policy = MantisPolicy(tiny_config(mean_resizing=mean_resizing))
+        rows = policy.backbone.vlm.get_input_embeddings().weight[policy.config.base_vocab_size :].detach()
+        return torch.cdist(rows, rows).max().item()
+
+    assert (
+        largest_distance(mean_resizing=True) < 1e-3
+    )  # transformers' mean resizing on a random-init backbone
+    assert largest_distance(mean_resizing=False) > 0.1
+
+
+def test_state_normalization_eps_bounds_a_state_dimension_that_never_moved_in_the_data():
+    config = tiny_config(use_state=True)
+    state_dim = config.robot_state_feature.shape[0]
+    stats = {
+        OBS_STATE: {
+            "mean": torch.zeros(state_dim),
+            "std": torch.cat([torch.ones(state_dim - 1), torch.zeros(1)]),
+        },
+        ACTION: {"min": -torch.ones(4), "max": torch.ones(4)},
+    }
+    observation = inference_batch()
+    observation[OBS_STATE] = torch.zeros(2, state_dim)
+    observation[OBS_STATE][:, -1] = 0.01  # 1 cm where the data never moved
+    preprocessor, _ = make_mantis_pre_post_processors(config, stats)
+    assert preprocessor(observation)[OBS_STATE][:, -1].abs().max() <= 1.0
+    preprocessor, _ = make_mantis_pre_post_processors(
+        dataclasses.replace(config, state_normalization_eps=1e-8), stats
+    )
+    assert preprocessor(observation)[OBS_STATE][:, -1].abs().max() > 1e5  # LeRobot's default eps

@@ -10,11 +10,12 @@ from pathlib import Path
 import pytest
 import torch
 from lerobot.utils.constants import ACTION
-from policy_fixtures import FRONT, PRESETS, tiny_config, train_batch
+from policy_fixtures import FRONT, PRESETS, SPREADS, tiny_config, train_batch
 
 from lerobot_mantis.backbone import MetaQueryTokens
 from lerobot_mantis.configuration_mantis import MantisConfig
 from lerobot_mantis.modeling_mantis import MantisPolicy
+from lerobot_mantis.training_stages import DECAYED_ROWS_KEY
 
 pytest_plugins = ("language_fixtures",)  # conversation_data, scene_qa_data
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
@@ -36,8 +37,10 @@ ROWS = {
 
 
 def stage_policy(stage: str, language_data=None, **overrides) -> MantisPolicy:
+    """The tiny preset in `stage`, with the paper's frozen ViT unless `overrides` say otherwise."""
     torch.manual_seed(0)
     language = {"language_data_path": str(language_data)} if stage == "stage3" else {}
+    overrides = {"train_vision_tower": False, **overrides}
     return MantisPolicy(tiny_config(training_stage=stage, **language, **overrides))
 
 
@@ -98,6 +101,29 @@ def test_stage_trains_exactly_its_parameters_and_rows(stage, conversation_data):
     assert not torch.equal(embedding[trainable_rows], before[EMBEDDING][trainable_rows])
 
 
+@pytest.mark.parametrize("stage", list(TRAINS))
+def test_train_vision_tower_adds_the_vit_and_merger_to_every_stage(stage, conversation_data):
+    policy = stage_policy(stage, conversation_data, train_vision_tower=True)
+    trainable = {n for n, p in policy.named_parameters() if p.requires_grad}
+    vision = {n for n, _ in policy.named_parameters() if n.startswith("backbone.vlm.model.visual.")}
+    assert vision and vision <= trainable
+    frozen_default = stage_policy(stage, conversation_data)
+    assert trainable - vision == {n for n, p in frozen_default.named_parameters() if p.requires_grad}
+
+
+def test_biases_and_norm_gains_get_no_weight_decay():
+    policy = stage_policy("finetune")
+    optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
+    vectors = matrices = 0
+    for group in optimizer.param_groups:
+        if DECAYED_ROWS_KEY in group:  # the row-masked embedding decays its own way (next test)
+            continue
+        for param in group["params"]:
+            assert (group["weight_decay"] == 0.0) == (param.ndim < 2), param.shape
+            vectors, matrices = vectors + (param.ndim < 2), matrices + (param.ndim >= 2)
+    assert vectors and matrices
+
+
 def test_trainable_rows_decay_like_adamw_and_frozen_rows_do_not():
     policy = stage_policy("stage2")
     embedding = policy.backbone.vlm.get_input_embeddings().weight
@@ -146,7 +172,7 @@ def test_stage1_ignores_actions_and_predicts_the_frame_of_each_samples_gap():
     for seed in range(3):
         torch.manual_seed(seed)
         loss, parts = policy.forward(batch)
-        assert set(parts) == {"loss_dvf"} and torch.isfinite(loss)
+        assert set(parts) == {"loss_dvf", *SPREADS} and torch.isfinite(loss)
         prompt_gaps = [{gap_of_token[i] for i in row.tolist() if i in gap_of_token} for row in seen["ids"]]
         assert all(len(g) == 1 for g in prompt_gaps)
         prompt_gaps = [g.pop() for g in prompt_gaps]

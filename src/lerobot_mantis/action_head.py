@@ -28,6 +28,7 @@ from torch import Tensor, nn
 _BETA_SCHEDULE = "squaredcos_cap_v2"
 _TIMESTEP_FREQ_DIM = 256
 _LN_EPS = 1e-6
+PREDICTION_TYPES = ("epsilon", "sample")
 
 
 def _dit_block(hidden_size: int, num_heads: int, mlp_ratio: float) -> nn.TransformerEncoderLayer:
@@ -71,10 +72,15 @@ class DiTActionHead(nn.Module):
         repeated_diffusion_steps: int = 8,
         condition_dropout: float = 0.1,
         state_dim: int | None = None,
+        num_visual_tokens: int = 0,
+        prediction_type: str = "epsilon",
+        clip_sample: bool = False,
     ):
         super().__init__()
         if not 0.0 <= condition_dropout <= 1.0:
             raise ValueError(f"condition_dropout must be in [0, 1], got {condition_dropout}")
+        if prediction_type not in PREDICTION_TYPES:
+            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
         if repeated_diffusion_steps < 1:
             raise ValueError(f"repeated_diffusion_steps must be >= 1, got {repeated_diffusion_steps}")
         self.condition_dim = condition_dim
@@ -82,9 +88,11 @@ class DiTActionHead(nn.Module):
         self.chunk_size = chunk_size
         self.num_condition_tokens = num_condition_tokens
         self.state_dim = state_dim
+        self.num_visual_tokens = num_visual_tokens
         self.num_inference_steps = num_inference_steps
         self.repeated_diffusion_steps = repeated_diffusion_steps
         self.condition_dropout = condition_dropout
+        self.prediction_type = prediction_type
 
         self.action_embedder = nn.Linear(action_dim, hidden_size)
         # Official DiT embedding: cos first, frequencies exp(-ln(1e4)·i/128) over the raw integer step.
@@ -92,8 +100,13 @@ class DiTActionHead(nn.Module):
         self.timestep_embedder = TimestepEmbedding(_TIMESTEP_FREQ_DIM, hidden_size, act_fn="silu")
         self.condition_embedder = nn.Linear(condition_dim, hidden_size)
         self.state_embedder = nn.Linear(state_dim, hidden_size) if state_dim is not None else None
+        # The visual skip path: the current frame's visual tokens (the backbone's input, of the LLM's width) as
+        # extra prefix tokens, each with its own position embedding, so the head can read where things are.
+        self.visual_embedder = nn.Linear(condition_dim, hidden_size) if num_visual_tokens else None
         self.null_condition = nn.Parameter(torch.empty(1, condition_dim))
-        self.num_prefix_tokens = num_condition_tokens + (1 if state_dim is not None else 0)
+        self.num_prefix_tokens = (
+            num_condition_tokens + (1 if state_dim is not None else 0) + num_visual_tokens
+        )
         self.pos_embed = nn.Parameter(
             torch.randn(self.num_prefix_tokens + chunk_size, hidden_size) * hidden_size**-0.5
         )
@@ -106,14 +119,16 @@ class DiTActionHead(nn.Module):
         self.noise_scheduler = DDPMScheduler(
             num_train_timesteps=num_train_timesteps,
             beta_schedule=_BETA_SCHEDULE,
-            prediction_type="epsilon",
-            clip_sample=False,
+            prediction_type=prediction_type,
+            clip_sample=clip_sample,
         )
         self.sample_scheduler = DDIMScheduler(
             num_train_timesteps=num_train_timesteps,
             beta_schedule=_BETA_SCHEDULE,
-            prediction_type="epsilon",
-            clip_sample=False,
+            prediction_type=prediction_type,
+            # Normalised actions lie in [-1, 1]: clipping the x0 estimate of every step keeps an undertrained
+            # head's samples in range (unclipped, they can run off; the official sampler does not clip).
+            clip_sample=clip_sample,
             # IDDPM's respaced DDIM uses alpha_bar_prev = 1 after t = 0, so the last step returns the x0 estimate.
             set_alpha_to_one=True,
             timestep_spacing="leading",
@@ -133,8 +148,7 @@ class DiTActionHead(nn.Module):
             self.timestep_embedder.linear_1,
             self.timestep_embedder.linear_2,
         ]
-        if self.state_embedder is not None:
-            embedders.append(self.state_embedder)
+        embedders += [e for e in (self.state_embedder, self.visual_embedder) if e is not None]
         for linear in embedders:
             nn.init.normal_(linear.weight, std=0.02)
         nn.init.normal_(self.null_condition, std=0.02)
@@ -152,10 +166,14 @@ class DiTActionHead(nn.Module):
         state: Tensor | None = None,
         drop_condition: Tensor | None = None,
         action_is_pad: Tensor | None = None,
+        visual: Tensor | None = None,
     ) -> Tensor:
-        """Predict the noise ε (B, H, A) in `noisy_actions` at integer diffusion `timesteps` (B,).
+        """Predict the noise ε (or, with prediction_type "sample", the clean chunk) (B, H, A) in `noisy_actions` at
+        integer diffusion `timesteps` (B,).
 
-        `drop_condition` (B,) bool replaces a sample's condition tokens by `null_condition`;
+        `visual` (B, num_visual_tokens, Dc) are the skip path's tokens, given exactly when the head has one.
+        `drop_condition` (B,) bool replaces a sample's condition tokens by `null_condition` (and zeroes its visual
+        tokens);
         `action_is_pad` (B, H) bool hides padded action tokens from attention.
         """
         if condition.shape[1:] != (self.num_condition_tokens, self.condition_dim):
@@ -169,6 +187,13 @@ class DiTActionHead(nn.Module):
             )
         if (state is None) != (self.state_embedder is None):
             raise ValueError("state must be given exactly when the head was built with state_dim")
+        if (visual is None) != (self.visual_embedder is None) or (
+            visual is not None and visual.shape[1:] != (self.num_visual_tokens, self.condition_dim)
+        ):
+            raise ValueError(
+                f"visual must be (B, {self.num_visual_tokens}, {self.condition_dim}) exactly when the head was built "
+                f"with num_visual_tokens > 0, got {None if visual is None else tuple(visual.shape)}"
+            )
         dtype = self.pos_embed.dtype
         with self._no_autocast():
             condition = condition.to(dtype)
@@ -179,6 +204,11 @@ class DiTActionHead(nn.Module):
             prefix = [self.condition_embedder(condition) + t_emb]
             if self.state_embedder is not None:
                 prefix.append(self.state_embedder(state.to(dtype))[:, None] + t_emb)
+            if self.visual_embedder is not None:
+                visual = visual.to(dtype)
+                if drop_condition is not None:
+                    visual = visual.masked_fill(drop_condition[:, None, None], 0.0)
+                prefix.append(self.visual_embedder(visual) + t_emb)
             x = torch.cat([*prefix, self.action_embedder(noisy_actions.to(dtype))], dim=1) + self.pos_embed
 
             key_padding_mask = None
@@ -196,8 +226,10 @@ class DiTActionHead(nn.Module):
         action_is_pad: Tensor | None = None,
         state: Tensor | None = None,
         generator: torch.Generator | None = None,
+        visual: Tensor | None = None,
     ) -> Tensor:
-        """ε-prediction MSE over the valid steps of `repeated_diffusion_steps` noise draws per sample.
+        """MSE of the predicted noise (or clean chunk) over the valid steps of `repeated_diffusion_steps` noise
+        draws per sample.
 
         Padded steps (`action_is_pad`, (B, H) bool) neither enter the loss nor are attended to, so their
         content has no effect. Condition dropout (to `null_condition`) applies in train mode only.
@@ -209,6 +241,7 @@ class DiTActionHead(nn.Module):
             actions = actions.float().repeat(r, 1, 1)
             condition = condition.repeat(r, 1, 1)
             state = state.repeat(r, 1) if state is not None else None
+            visual = visual.repeat(r, 1, 1) if visual is not None else None
             pad = action_is_pad.bool().repeat(r, 1) if action_is_pad is not None else None
             n = actions.shape[0]
 
@@ -220,9 +253,12 @@ class DiTActionHead(nn.Module):
             if self.training and self.condition_dropout > 0:
                 drop = torch.rand(n, generator=generator, device=device) < self.condition_dropout
             noisy = self.noise_scheduler.add_noise(actions, noise, timesteps)
-            pred = self(noisy, timesteps, condition, state, drop_condition=drop, action_is_pad=pad)
+            pred = self(
+                noisy, timesteps, condition, state, drop_condition=drop, action_is_pad=pad, visual=visual
+            )
 
-            err = (pred.float() - noise) ** 2
+            target = noise if self.prediction_type == "epsilon" else actions
+            err = (pred.float() - target) ** 2
             if pad is None:
                 return err.mean()
             valid = (~pad).unsqueeze(-1).to(err.dtype)
@@ -237,6 +273,7 @@ class DiTActionHead(nn.Module):
         generator: torch.Generator | None = None,
         num_inference_steps: int | None = None,
         guidance_scale: float = 0.0,
+        visual: Tensor | None = None,
     ) -> Tensor:
         """Denoise Gaussian noise into a float32 action chunk (B, H, A) with η = 0 DDIM.
 
@@ -258,11 +295,12 @@ class DiTActionHead(nn.Module):
             if use_cfg:
                 condition = condition.repeat(2, 1, 1)
                 state = state.repeat(2, 1) if state is not None else None
+                visual = visual.repeat(2, 1, 1) if visual is not None else None
                 drop = torch.arange(2 * b, device=device) >= b
             for t in scheduler.timesteps:
                 model_in = x.repeat(2, 1, 1) if use_cfg else x
                 timesteps = t.to(device).expand(model_in.shape[0])
-                eps = self(model_in, timesteps, condition, state, drop_condition=drop)
+                eps = self(model_in, timesteps, condition, state, drop_condition=drop, visual=visual)
                 eps = eps.float()
                 if use_cfg:
                     eps_cond, eps_null = eps.chunk(2)

@@ -22,6 +22,7 @@ from transformers import (
     Qwen2_5_VLProcessor,
 )
 from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import rotate_half
+from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
 
 from .configuration_mantis import MantisConfig
 from .language_data import IGNORE_INDEX, Conversation, assistant_labels
@@ -269,12 +270,31 @@ class MantisBackbone(nn.Module):
             )
         total = base + len(self.tokens.all_tokens)
         if embeddings.num_embeddings != total:
-            self.vlm.resize_token_embeddings(total, mean_resizing=True)
+            self.vlm.resize_token_embeddings(total, mean_resizing=config.mean_resizing)
         config.vlm_config = json.loads(self.vlm.config.to_json_string(use_diff=False))
 
     @property
     def hidden_size(self) -> int:
         return self.vlm.config.text_config.hidden_size
+
+    def image_layout(self, height: int, width: int) -> tuple[tuple[int, int], tuple[int, int]]:
+        """The (height, width) the image processor resizes a height x width image to, and its LLM token grid."""
+        processor = self.processor.image_processor
+        factor = processor.patch_size * processor.merge_size
+        size = smart_resize(
+            height,
+            width,
+            factor=factor,
+            min_pixels=processor.size["shortest_edge"],
+            max_pixels=processor.size["longest_edge"],
+        )
+        return size, (size[0] // factor, size[1] // factor)
+
+    @property
+    def num_primary_tokens(self) -> int:
+        """LLM tokens of one primary image at `primary_image_size`."""
+        rows, cols = self.image_layout(self.config.primary_image_size, self.config.primary_image_size)[1]
+        return rows * cols
 
     def prompt(self, instruction: str, gap: int, with_wrist: bool) -> str:
         """The full text of one sample: chat template with the image placeholders, then the meta queries."""

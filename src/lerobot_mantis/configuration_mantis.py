@@ -52,6 +52,10 @@ class MantisConfig(PreTrainedConfig):
     gripper_value_at_or_above: float = -1.0
     gripper_value_below: float = 1.0
 
+    # Added to the state's std when normalising (LeRobot's normalizer eps, 1e-8 by default): a dimension that hardly
+    # moves in the data (std ~1e-4) would turn any deviation at evaluation into a huge input.
+    state_normalization_eps: float = 1e-2
+
     normalization_mapping: dict[str, NormalizationMode] = field(
         default_factory=lambda: {
             "VISUAL": NormalizationMode.IDENTITY,
@@ -75,6 +79,13 @@ class MantisConfig(PreTrainedConfig):
     max_gap: int = 6
     foresight_gap: int | None = None  # frames between o_t and the DVF target; None = chunk_size
     gradient_checkpointing: bool = False
+    # New [LAT]/[GAP]/[ACT] rows start at the mean of the pretrained rows plus their covariance's noise (transformers'
+    # mean_resizing, the official code). On a random-init backbone that covariance is tiny and all rows come out
+    # alike (pairwise distance ~1e-5); False draws them like any other row (N(0, initializer_range)).
+    mean_resizing: bool = True
+    # Train the ViT and its merger too. The paper freezes its pretrained ViT; a random-init one frozen is a fixed
+    # random projection of the pixels.
+    train_vision_tower: bool = False
 
     # DVF head.
     use_dvf: bool = True
@@ -103,6 +114,17 @@ class MantisConfig(PreTrainedConfig):
     action_num_inference_steps: int = 10
     repeated_diffusion_steps: int = 8
     condition_dropout: float = 0.1
+    # The action head also attends to the current primary frame's visual tokens (a skip path, as the DVF head has).
+    # A random-init backbone's [ACT] states carry no "where": at init its attention is near uniform, so they pool
+    # the image tokens like a bag, and Qwen2.5-VL has no absolute position embedding to break the tie. A
+    # pretrained backbone has learned to localise, so the paper reads [ACT] alone.
+    action_visual_skip: bool = False
+    # What the DiT predicts: "epsilon" (the paper) or "sample" (the clean chunk). ε-MSE weights each noise level's
+    # chunk error by its SNR, so the high-noise levels, where only the condition tells the chunk, barely count;
+    # a head trained from scratch then learns to ignore its condition. "sample" weights them all alike.
+    action_prediction_type: str = "epsilon"
+    # Clip every DDIM step's clean-chunk estimate to the normalised action range [-1, 1] (the paper does not).
+    action_clip_sample: bool = False
 
     # Loss weights: loss = dvf_loss_weight * L_DVF + action_loss_weight * L_action (+ language_loss_weight * L_lang).
     dvf_loss_weight: float = 0.1

@@ -16,10 +16,10 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 from torchvision.transforms import InterpolationMode
 from torchvision.transforms.v2 import functional as TF  # noqa: N812
-from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
 
 from .action_head import DiTActionHead
 from .backbone import BackboneOutput, MantisBackbone
+from .conditioning import relative_spread
 from .configuration_mantis import MantisConfig
 from .dvf_head import DVFHead
 from .hub import mantis_model_card
@@ -109,6 +109,9 @@ class MantisPolicy(PreTrainedPolicy):
             repeated_diffusion_steps=config.repeated_diffusion_steps,
             condition_dropout=config.condition_dropout,
             state_dim=config.state_dim,
+            num_visual_tokens=self.backbone.num_primary_tokens if config.action_visual_skip else 0,
+            prediction_type=config.action_prediction_type,
+            clip_sample=config.action_clip_sample,
         )
         self.stage = get_stage(config.training_stage)
         self._row_freeze = apply_stage(self, self.stage, language=config.language_weight > 0)
@@ -225,6 +228,10 @@ class MantisPolicy(PreTrainedPolicy):
         inputs = self.backbone.pack(primary, wrist, tasks, gap=self.config.gap if gap is None else gap)
         return self.backbone(inputs, **backbone_kwargs)
 
+    def _action_visual(self, encoded: BackboneOutput) -> Tensor | None:
+        """The visual tokens of the action head's skip path (`action_visual_skip`), else None."""
+        return encoded.visual_tokens.float() if self.config.action_visual_skip else None
+
     def _state(self, batch: dict) -> Tensor | None:
         if not self.config.use_state:
             return None
@@ -245,13 +252,19 @@ class MantisPolicy(PreTrainedPolicy):
             self._validate_batch({k: v for k, v in batch.items() if not k.startswith(ACTION)}, training=False)
         gaps, target_index = self._sample_gaps(batch) if self.stage.multi_gap else (None, None)
         encoded = self._encode(batch, gap=gaps)
-        terms, parts = [], {}
+        # The collapse watch: how much the [ACT] states and visual tokens still differ across the batch.
+        terms = []
+        parts = {
+            "spread_act": relative_spread(encoded.action_states),
+            "spread_visual": relative_spread(encoded.visual_tokens),
+        }
         if self.stage.action_loss:
             action_loss = self.action_head.loss(
                 encoded.action_states.float(),
                 batch[ACTION],
                 batch.get(ACTION_IS_PAD),
                 state=self._state(batch),
+                visual=self._action_visual(encoded),
             )
             terms.append(self.config.action_loss_weight * action_loss)
             parts["loss_action"] = action_loss.item()
@@ -337,7 +350,10 @@ class MantisPolicy(PreTrainedPolicy):
         encoded = self._encode(batch, text_to_image_attention=attention)
         self.record_predicted_latents(encoded, envs)
         chunk = self.action_head.sample(
-            encoded.action_states.float(), state=self._state(batch), generator=generator
+            encoded.action_states.float(),
+            state=self._state(batch),
+            visual=self._action_visual(encoded),
+            generator=generator,
         )
         return chunk, encoded.text_to_image_attention
 
@@ -345,20 +361,12 @@ class MantisPolicy(PreTrainedPolicy):
         """The (inference) primary images resized exactly as the backbone's image processor does, and their token
         grid."""
         primary = self._resize(batch[self.config.camera_keys[0]], self.config.primary_image_size)
-        processor = self.backbone.processor.image_processor
-        factor = processor.patch_size * processor.merge_size
-        height, width = smart_resize(
-            primary.shape[-2],
-            primary.shape[-1],
-            factor=factor,
-            min_pixels=processor.size["shortest_edge"],
-            max_pixels=processor.size["longest_edge"],
-        )
+        (height, width), grid = self.backbone.image_layout(*primary.shape[-2:])
         if (height, width) != tuple(primary.shape[-2:]):
             primary = TF.resize(
                 primary, [height, width], interpolation=InterpolationMode.BICUBIC, antialias=True
             )
-        return primary, (height // factor, width // factor)
+        return primary, grid
 
     @torch.no_grad()
     def select_action(self, batch: dict, generator: torch.Generator | None = None) -> Tensor:

@@ -34,6 +34,9 @@ def make_mantis_pre_post_processors(
 ]:
     """Build the (preprocessor, postprocessor) pair for a Mantis policy."""
     steps = make_default_policy_processor_steps(config, dataset_stats, normalizer_device=config.device)
+    # Only the state is MEAN_STD-normalised (images are identity, actions min-max, where eps only replaces a zero
+    # range), so the normalizer's eps acts as a floor on the state's std.
+    steps.normalize.eps = config.state_normalization_eps
     gripper = (
         [
             GripperBinarizerStep(

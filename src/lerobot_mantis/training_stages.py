@@ -7,7 +7,9 @@
 | stage3   | DVF head, action head, LLM (+ tied lm_head)         | text, LAT, ACT           | + β·L_lang (β = 0.005)    |
 | finetune | DVF head, action head, LLM (+ tied lm_head)         | LAT, ACT (+ text with β) | α·L_DVF + L_action (+ β)  |
 
-The ViT (with its merger) and the DC-AE are frozen in every stage. Frozen modules are left out of the optimizer.
+The DC-AE is frozen in every stage, and so is the ViT (with its merger) unless ``train_vision_tower`` is set (a
+random-init backbone, where a frozen ViT is a fixed random projection). Frozen modules are left out of the optimizer.
+Biases and norm gains get no weight decay.
 
 Row-level freezing: the token embedding (tied to ``lm_head`` in Qwen2.5-VL) is one matrix whose rows freeze per
 stage. A gradient hook zeroes the gradient of the frozen rows, and the matrix sits in its own AdamW param group
@@ -149,6 +151,7 @@ def apply_stage(policy: MantisPolicy, stage: Stage, language: bool) -> Embedding
     """Set `requires_grad` on every module for `stage` and install the row freezing of the token embedding."""
     vlm = policy.backbone.vlm
     vlm.requires_grad_(False)
+    vlm.model.visual.requires_grad_(policy.config.train_vision_tower)
     if stage.train_llm:
         vlm.model.language_model.requires_grad_(True)
         vlm.lm_head.requires_grad_(True)
@@ -169,7 +172,12 @@ def apply_stage(policy: MantisPolicy, stage: Stage, language: bool) -> Embedding
 
 
 def optimizer_param_groups(policy: MantisPolicy, rows: EmbeddingRowFreeze, weight_decay: float) -> list[dict]:
-    """Param groups for `get_optim_params`: every trainable parameter, the row-masked weights in their own group."""
+    """Param groups for `get_optim_params`: matrices with the preset's weight decay, biases and norm gains without
+    (as the official HF Trainer does), and the row-masked weights in their own group."""
     masked = {id(weight) for weight in rows.weights}
     others = [p for p in policy.parameters() if p.requires_grad and id(p) not in masked]
-    return [{"params": others}, rows.param_group(weight_decay)]
+    return [
+        {"params": [p for p in others if p.ndim >= 2]},
+        {"params": [p for p in others if p.ndim < 2], "weight_decay": 0.0},
+        rows.param_group(weight_decay),
+    ]

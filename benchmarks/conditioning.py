@@ -1,0 +1,62 @@
+"""Does a Mantis checkpoint look at its inputs? Prints the image- and instruction-shuffle sensitivity of its
+predicted action chunks and the collapse figures (relative across-batch spread of visual tokens and [ACT] states).
+
+    .venv/bin/python benchmarks/conditioning.py --policy-path <ckpt>/pretrained_model --dataset-root <dataset>
+
+Frames are drawn at random from the dataset (default 64, seed 0) and normalised by the checkpoint's own
+preprocessor. A policy that uses its cameras changes its chunk far more when the images are rolled across the batch
+than when only the diffusion noise seed changes (`image_change_vs_noise` >> 1), and predicts worse with shuffled
+images (`mse_to_truth_image_shuffled` > `mse_to_truth`). The instruction probe only means something on a dataset
+with several instructions (`distinct_instructions`).
+"""
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.utils.constants import ACTION
+
+from lerobot_mantis.conditioning import conditioning_report
+
+
+def load_batch(dataset_root: Path, frames: int, seed: int, preprocessor, config) -> dict:
+    """`frames` random dataset frames with their action chunks, stacked and normalised like a training batch."""
+    repo_id = f"local/{dataset_root.name}"
+    fps = LeRobotDatasetMetadata(repo_id, root=dataset_root).fps
+    delta_timestamps = {ACTION: [i / fps for i in config.action_delta_indices]}
+    dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=delta_timestamps)
+    indices = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:frames].tolist()
+    samples = [dataset[i] for i in indices]
+    keys = [k for k in samples[0] if k.startswith("observation.") and not k.endswith("_is_pad")]
+    batch = {k: torch.stack([s[k] for s in samples]) for k in [*keys, ACTION]}
+    batch["task"] = [s["task"] for s in samples]
+    return preprocessor(batch)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--policy-path", type=Path, required=True)
+    parser.add_argument("--dataset-root", type=Path, required=True)
+    parser.add_argument("--frames", type=int, default=64)
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args(argv)
+
+    config = PreTrainedConfig.from_pretrained(args.policy_path)
+    config.device = "cpu"
+    policy = get_policy_class(config.type).from_pretrained(args.policy_path, config=config).eval()
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(args.policy_path))
+    batch = load_batch(args.dataset_root, args.frames, args.seed, preprocessor, config)
+    report = conditioning_report(policy, batch, list(config.image_features), seed=args.seed)
+    report = {"policy_path": str(args.policy_path), "dataset_root": str(args.dataset_root), **report}
+    print(json.dumps(report, indent=2))
+    return report
+
+
+if __name__ == "__main__":
+    main()
