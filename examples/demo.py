@@ -1,6 +1,6 @@
 """The main job on the embedded default: record Fetch demos, train tiny Mantis with lerobot-train, evaluate it.
 
-    python examples/demo.py [--task FetchReach-v4] [--episodes 50] [--steps 800] [--eval-episodes 10]
+    python examples/demo.py [--task FetchReach-v4] [--episodes 50] [--steps 800] [--eval-episodes 10] [--no-state]
 
 Everything runs offline on a CPU. Re-running reuses the recorded dataset and a finished training run, so the
 command is idempotent; pass --fresh to start over. Outputs land under --output (default outputs/demo/<task>):
@@ -29,13 +29,26 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--steps", type=int, default=800, help="training steps")
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--eval-episodes", type=int, default=10)
-    parser.add_argument("--output", type=Path, default=None, help="default: outputs/demo/<task>")
+    parser.add_argument(
+        "--state",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="condition the action head on the robot state too (--policy.use_state); --no-state trains from "
+        "the cameras and the instruction alone, which needs far more than the demo's steps",
+    )
+    parser.add_argument(
+        "--output",
+        type=Path,
+        default=None,
+        help="default: outputs/demo/<task>, or <task>-pixels with --no-state",
+    )
     parser.add_argument(
         "--fresh", action="store_true", help="delete earlier demo outputs for this task first"
     )
     args = parser.parse_args(argv)
 
-    output = (args.output or REPO / "outputs" / "demo" / args.task).resolve()
+    run_name = args.task if args.state else f"{args.task}-pixels"
+    output = (args.output or REPO / "outputs" / "demo" / run_name).resolve()
     if args.fresh:
         shutil.rmtree(output, ignore_errors=True)
     output.mkdir(parents=True, exist_ok=True)
@@ -62,6 +75,7 @@ def main(argv: list[str] | None = None) -> None:
             [
                 str(bin_dir / "lerobot-train"),
                 f"--policy=include {TINY_PRESET}",
+                f"--policy.use_state={str(args.state).lower()}",
                 f"--dataset.repo_id=local/{args.task}",
                 f"--dataset.root={dataset_root}",
                 f"--output_dir={train_dir}",

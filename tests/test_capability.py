@@ -55,7 +55,6 @@ def test_actions_follow_the_image_after_a_short_training():
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
         optimizer.step()
-    assert parts["spread_visual"] > 0.05, parts  # the visual tokens did not collapse either
 
     held_out, side = scenes(64, torch.Generator().manual_seed(2), policy.config.chunk_size)
     accuracy = (predicted_side(policy, held_out) == side).float().mean().item()
@@ -65,3 +64,4 @@ def test_actions_follow_the_image_after_a_short_training():
     swapped = {**held_out, FRONT: held_out[FRONT].roll(1, 0)}
     follows_swap = (predicted_side(policy, swapped) == side.roll(1, 0)).float().mean().item()
     assert follows_swap >= 0.9, f"after swapping the images, {follows_swap:.0%} of the actions follow them"
+    assert parts["spread_visual"] > 0.05, parts  # and the visual tokens did not collapse in training
