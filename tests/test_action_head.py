@@ -256,3 +256,20 @@ def test_clip_sample_keeps_every_sampled_action_in_the_normalised_range():
             clipped.final_proj.weight.mul_(8)
         assert free.sample(condition, generator=gen()).abs().max() > 1.0, prediction_type
         assert clipped.sample(condition, generator=gen()).abs().max() <= 1.0, prediction_type
+
+
+def test_instruction_tokens_condition_the_chunk_and_padded_ones_are_ignored():
+    head = randomize_output_layer(tiny_head(num_instruction_tokens=4))
+    condition, _ = batch(2)
+    states = torch.randn(2, 4, COND_DIM, generator=gen(3))
+    valid = torch.tensor([[True, True, False, False], [True, True, True, False]])
+    sampled = head.sample(condition, instruction=(states, valid), generator=gen())
+    other_words = states.clone()
+    other_words[:, 0] += 1.0
+    assert not torch.allclose(
+        sampled, head.sample(condition, instruction=(other_words, valid), generator=gen())
+    )
+    padding_changed = states.clone()
+    padding_changed[~valid] = 100.0
+    same = head.sample(condition, instruction=(padding_changed, valid), generator=gen())
+    assert torch.allclose(sampled, same, atol=1e-5)

@@ -292,3 +292,16 @@ def test_state_normalization_eps_bounds_a_state_dimension_that_never_moved_in_th
         dataclasses.replace(config, state_normalization_eps=1e-8), stats
     )
     assert preprocessor(observation)[OBS_STATE][:, -1].abs().max() > 1e5  # LeRobot's default eps
+
+
+def test_instruction_path_reads_the_instruction_tokens_states():
+    torch.manual_seed(0)
+    policy = MantisPolicy(tiny_config(action_instruction_tokens=4))
+    batch = inference_batch(2)
+    batch["task"] = ["push the block to the red target", "push"]
+    encoded = policy._encode(batch)
+    tokenizer = policy.backbone.processor.tokenizer
+    lengths = [len(tokenizer(t, add_special_tokens=False).input_ids) for t in batch["task"]]
+    assert encoded.instruction_valid.sum(1).tolist() == [min(4, n) for n in lengths]
+    assert encoded.instruction_states.shape == (2, 4, policy.backbone.hidden_size)
+    assert not encoded.instruction_states[~encoded.instruction_valid].any()  # padding is zeros

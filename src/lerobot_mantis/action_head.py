@@ -50,6 +50,14 @@ def _dit_block(hidden_size: int, num_heads: int, mlp_ratio: float) -> nn.Transfo
     return block
 
 
+def _repeat(instruction: tuple[Tensor, Tensor] | None, times: int) -> tuple[Tensor, Tensor] | None:
+    """The instruction states and validity tiled `times` along the batch."""
+    if instruction is None:
+        return None
+    states, valid = instruction
+    return states.repeat(times, 1, 1), valid.repeat(times, 1)
+
+
 class DiTActionHead(nn.Module):
     """Diffusion-transformer action head mapping condition tokens (B, N, Dc) to an action chunk (B, H, A).
 
@@ -73,6 +81,7 @@ class DiTActionHead(nn.Module):
         condition_dropout: float = 0.1,
         state_dim: int | None = None,
         num_visual_tokens: int = 0,
+        num_instruction_tokens: int = 0,
         prediction_type: str = "epsilon",
         clip_sample: bool = False,
     ):
@@ -89,6 +98,7 @@ class DiTActionHead(nn.Module):
         self.num_condition_tokens = num_condition_tokens
         self.state_dim = state_dim
         self.num_visual_tokens = num_visual_tokens
+        self.num_instruction_tokens = num_instruction_tokens
         self.num_inference_steps = num_inference_steps
         self.repeated_diffusion_steps = repeated_diffusion_steps
         self.condition_dropout = condition_dropout
@@ -103,9 +113,14 @@ class DiTActionHead(nn.Module):
         # The visual skip path: the current frame's visual tokens (the backbone's input, of the LLM's width) as
         # extra prefix tokens, each with its own position embedding, so the head can read where things are.
         self.visual_embedder = nn.Linear(condition_dim, hidden_size) if num_visual_tokens else None
+        # The instruction skip path: the backbone's last-layer states of the instruction tokens (padded ones masked).
+        self.instruction_embedder = nn.Linear(condition_dim, hidden_size) if num_instruction_tokens else None
         self.null_condition = nn.Parameter(torch.empty(1, condition_dim))
         self.num_prefix_tokens = (
-            num_condition_tokens + (1 if state_dim is not None else 0) + num_visual_tokens
+            num_condition_tokens
+            + (1 if state_dim is not None else 0)
+            + num_visual_tokens
+            + num_instruction_tokens
         )
         self.pos_embed = nn.Parameter(
             torch.randn(self.num_prefix_tokens + chunk_size, hidden_size) * hidden_size**-0.5
@@ -148,7 +163,8 @@ class DiTActionHead(nn.Module):
             self.timestep_embedder.linear_1,
             self.timestep_embedder.linear_2,
         ]
-        embedders += [e for e in (self.state_embedder, self.visual_embedder) if e is not None]
+        optional = (self.state_embedder, self.visual_embedder, self.instruction_embedder)
+        embedders += [e for e in optional if e is not None]
         for linear in embedders:
             nn.init.normal_(linear.weight, std=0.02)
         nn.init.normal_(self.null_condition, std=0.02)
@@ -167,12 +183,14 @@ class DiTActionHead(nn.Module):
         drop_condition: Tensor | None = None,
         action_is_pad: Tensor | None = None,
         visual: Tensor | None = None,
+        instruction: tuple[Tensor, Tensor] | None = None,
     ) -> Tensor:
         """Predict the noise ε (or, with prediction_type "sample", the clean chunk) (B, H, A) in `noisy_actions` at
         integer diffusion `timesteps` (B,).
 
-        `visual` (B, num_visual_tokens, Dc) are the skip path's tokens, given exactly when the head has one.
-        `drop_condition` (B,) bool replaces a sample's condition tokens by `null_condition` (and zeroes its visual
+        `visual` (B, num_visual_tokens, Dc) and `instruction` ((B, num_instruction_tokens, Dc) states, (B, N) bool
+        validity) are the skip paths' tokens, each given exactly when the head has that path.
+        `drop_condition` (B,) bool replaces a sample's condition tokens by `null_condition` (and zeroes its skip
         tokens);
         `action_is_pad` (B, H) bool hides padded action tokens from attention.
         """
@@ -194,6 +212,14 @@ class DiTActionHead(nn.Module):
                 f"visual must be (B, {self.num_visual_tokens}, {self.condition_dim}) exactly when the head was built "
                 f"with num_visual_tokens > 0, got {None if visual is None else tuple(visual.shape)}"
             )
+        if (instruction is None) != (self.instruction_embedder is None) or (
+            instruction is not None
+            and instruction[0].shape[1:] != (self.num_instruction_tokens, self.condition_dim)
+        ):
+            raise ValueError(
+                f"instruction states must be (B, {self.num_instruction_tokens}, {self.condition_dim}) exactly when "
+                "the head was built with num_instruction_tokens > 0"
+            )
         dtype = self.pos_embed.dtype
         with self._no_autocast():
             condition = condition.to(dtype)
@@ -209,12 +235,25 @@ class DiTActionHead(nn.Module):
                 if drop_condition is not None:
                     visual = visual.masked_fill(drop_condition[:, None, None], 0.0)
                 prefix.append(self.visual_embedder(visual) + t_emb)
+            hidden = torch.zeros(
+                noisy_actions.shape[0],
+                self.num_prefix_tokens + self.chunk_size,
+                dtype=torch.bool,
+                device=noisy_actions.device,
+            )
+            if self.instruction_embedder is not None:
+                states, valid = instruction[0].to(dtype), instruction[1].bool()
+                if drop_condition is not None:
+                    states = states.masked_fill(drop_condition[:, None, None], 0.0)
+                prefix.append(self.instruction_embedder(states) + t_emb)
+                hidden[
+                    :, self.num_prefix_tokens - self.num_instruction_tokens : self.num_prefix_tokens
+                ] = ~valid
             x = torch.cat([*prefix, self.action_embedder(noisy_actions.to(dtype))], dim=1) + self.pos_embed
 
-            key_padding_mask = None
-            if action_is_pad is not None and action_is_pad.any():
-                prefix_valid = action_is_pad.new_zeros(action_is_pad.shape[0], self.num_prefix_tokens)
-                key_padding_mask = torch.cat([prefix_valid, action_is_pad], dim=1)
+            if action_is_pad is not None:
+                hidden[:, self.num_prefix_tokens :] = action_is_pad.bool()
+            key_padding_mask = hidden if hidden.any() else None
             for block in self.blocks:
                 x = block(x, src_key_padding_mask=key_padding_mask)
             return self.final_proj(self.final_norm(x[:, -self.chunk_size :]))
@@ -227,6 +266,7 @@ class DiTActionHead(nn.Module):
         state: Tensor | None = None,
         generator: torch.Generator | None = None,
         visual: Tensor | None = None,
+        instruction: tuple[Tensor, Tensor] | None = None,
     ) -> Tensor:
         """MSE of the predicted noise (or clean chunk) over the valid steps of `repeated_diffusion_steps` noise
         draws per sample.
@@ -242,6 +282,7 @@ class DiTActionHead(nn.Module):
             condition = condition.repeat(r, 1, 1)
             state = state.repeat(r, 1) if state is not None else None
             visual = visual.repeat(r, 1, 1) if visual is not None else None
+            instruction = _repeat(instruction, r)
             pad = action_is_pad.bool().repeat(r, 1) if action_is_pad is not None else None
             n = actions.shape[0]
 
@@ -254,7 +295,14 @@ class DiTActionHead(nn.Module):
                 drop = torch.rand(n, generator=generator, device=device) < self.condition_dropout
             noisy = self.noise_scheduler.add_noise(actions, noise, timesteps)
             pred = self(
-                noisy, timesteps, condition, state, drop_condition=drop, action_is_pad=pad, visual=visual
+                noisy,
+                timesteps,
+                condition,
+                state,
+                drop_condition=drop,
+                action_is_pad=pad,
+                visual=visual,
+                instruction=instruction,
             )
 
             target = noise if self.prediction_type == "epsilon" else actions
@@ -274,6 +322,7 @@ class DiTActionHead(nn.Module):
         num_inference_steps: int | None = None,
         guidance_scale: float = 0.0,
         visual: Tensor | None = None,
+        instruction: tuple[Tensor, Tensor] | None = None,
     ) -> Tensor:
         """Denoise Gaussian noise into a float32 action chunk (B, H, A) with η = 0 DDIM.
 
@@ -296,11 +345,20 @@ class DiTActionHead(nn.Module):
                 condition = condition.repeat(2, 1, 1)
                 state = state.repeat(2, 1) if state is not None else None
                 visual = visual.repeat(2, 1, 1) if visual is not None else None
+                instruction = _repeat(instruction, 2)
                 drop = torch.arange(2 * b, device=device) >= b
             for t in scheduler.timesteps:
                 model_in = x.repeat(2, 1, 1) if use_cfg else x
                 timesteps = t.to(device).expand(model_in.shape[0])
-                eps = self(model_in, timesteps, condition, state, drop_condition=drop, visual=visual)
+                eps = self(
+                    model_in,
+                    timesteps,
+                    condition,
+                    state,
+                    drop_condition=drop,
+                    visual=visual,
+                    instruction=instruction,
+                )
                 eps = eps.float()
                 if use_cfg:
                     eps_cond, eps_null = eps.chunk(2)

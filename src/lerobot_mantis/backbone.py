@@ -89,6 +89,10 @@ class BackboneOutput:
     # (B, Np) instruction-text -> primary-image attention, averaged over the chosen layers, heads and text tokens
     # (row-major over primary_grid); only computed when asked for (ATE).
     text_to_image_attention: Tensor | None = None
+    # (B, N, D) last-layer states of the first N instruction tokens and their (B, N) validity, N =
+    # action_instruction_tokens (only when that is > 0).
+    instruction_states: Tensor | None = None
+    instruction_valid: Tensor | None = None
 
 
 def _positions(mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -441,11 +445,13 @@ class MantisBackbone(nn.Module):
         embeds = embeds.masked_scatter(
             (input_ids == self.image_token_id).unsqueeze(-1).expand_as(embeds), flat
         )
+        text, primary = self._text_and_primary(input_ids)
         probe = (
             _TextToImageAttention(
                 self._attention_modules(),
                 model.language_model.rotary_emb,
-                *self._text_and_primary(input_ids),
+                text,
+                primary,
                 inputs["attention_mask"],
             )
             if text_to_image_attention
@@ -469,10 +475,28 @@ class MantisBackbone(nn.Module):
             input_ids, torch.tensor(self.gap_ids + self.latent_ids, device=input_ids.device)
         )
         action_mask = torch.isin(input_ids, torch.tensor(self.action_ids, device=input_ids.device))
+        instruction_states, instruction_valid = self._instruction_states(hidden, text)
         return BackboneOutput(
             visual_tokens=torch.stack(image_embeds[::images_per_sample]),
             foresight_states=hidden[foresight_mask].view(batch, -1, width),
             action_states=hidden[action_mask].view(batch, -1, width),
             primary_grid=(rows, cols),
             text_to_image_attention=probe.result if text_to_image_attention else None,
+            instruction_states=instruction_states,
+            instruction_valid=instruction_valid,
         )
+
+    def _instruction_states(self, hidden: Tensor, text: Tensor) -> tuple[Tensor | None, Tensor | None]:
+        """The last-layer states at the first `action_instruction_tokens` instruction positions of `text` (B, S),
+        right-padded with zeros, and their validity; (None, None) when that count is 0."""
+        count = self.config.action_instruction_tokens
+        if count == 0:
+            return None, None
+        index, valid = _positions(text)
+        index, valid = index[:, :count], valid[:, :count]
+        states = hidden.gather(1, index[..., None].expand(-1, -1, hidden.shape[-1])) * valid[..., None]
+        missing = count - index.shape[1]
+        if missing > 0:
+            states = torch.nn.functional.pad(states, (0, 0, 0, missing))
+            valid = torch.nn.functional.pad(valid, (0, missing))
+        return states, valid

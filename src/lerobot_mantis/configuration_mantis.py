@@ -119,6 +119,11 @@ class MantisConfig(PreTrainedConfig):
     # the image tokens like a bag, and Qwen2.5-VL has no absolute position embedding to break the tie. A
     # pretrained backbone has learned to localise, so the paper reads [ACT] alone.
     action_visual_skip: bool = False
+    # The action head also attends to the LLM's last-layer states of the first N instruction tokens (0 = off, the
+    # paper). The [ACT] queries of a random-init backbone average the whole prompt, in which the words that tell
+    # one target from another ("red", "left") weigh little next to the image tokens; the instruction tokens' own
+    # states still carry them.
+    action_instruction_tokens: int = 0
     # What the DiT predicts: "epsilon" (the paper) or "sample" (the clean chunk). ε-MSE weights each noise level's
     # chunk error by its SNR, so the high-noise levels, where only the condition tells the chunk, barely count;
     # a head trained from scratch then learns to ignore its condition. "sample" weights them all alike.
@@ -185,6 +190,10 @@ class MantisConfig(PreTrainedConfig):
             raise ValueError(
                 "--policy.ate_attention_layers must be a non-empty list of distinct backbone layer indices >= 0, "
                 f"or null for all layers; got {self.ate_attention_layers}."
+            )
+        if self.action_instruction_tokens < 0:
+            raise ValueError(
+                f"--policy.action_instruction_tokens must be >= 0 (0 turns it off), got {self.action_instruction_tokens}."
             )
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}.")

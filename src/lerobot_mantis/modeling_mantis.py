@@ -110,6 +110,7 @@ class MantisPolicy(PreTrainedPolicy):
             condition_dropout=config.condition_dropout,
             state_dim=config.state_dim,
             num_visual_tokens=self.backbone.num_primary_tokens if config.action_visual_skip else 0,
+            num_instruction_tokens=config.action_instruction_tokens,
             prediction_type=config.action_prediction_type,
             clip_sample=config.action_clip_sample,
         )
@@ -232,6 +233,13 @@ class MantisPolicy(PreTrainedPolicy):
         """The visual tokens of the action head's skip path (`action_visual_skip`), else None."""
         return encoded.visual_tokens.float() if self.config.action_visual_skip else None
 
+    @staticmethod
+    def _action_instruction(encoded: BackboneOutput) -> tuple[Tensor, Tensor] | None:
+        """The instruction states and validity of the action head's instruction path, else None."""
+        if encoded.instruction_states is None:
+            return None
+        return encoded.instruction_states.float(), encoded.instruction_valid
+
     def _state(self, batch: dict) -> Tensor | None:
         if not self.config.use_state:
             return None
@@ -265,6 +273,7 @@ class MantisPolicy(PreTrainedPolicy):
                 batch.get(ACTION_IS_PAD),
                 state=self._state(batch),
                 visual=self._action_visual(encoded),
+                instruction=self._action_instruction(encoded),
             )
             terms.append(self.config.action_loss_weight * action_loss)
             parts["loss_action"] = action_loss.item()
@@ -353,6 +362,7 @@ class MantisPolicy(PreTrainedPolicy):
             encoded.action_states.float(),
             state=self._state(batch),
             visual=self._action_visual(encoded),
+            instruction=self._action_instruction(encoded),
             generator=generator,
         )
         return chunk, encoded.text_to_image_attention
