@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> None:
             ),
             "action head loss (DiT)": timed(
                 lambda: policy.action_head.loss(
-                    encoded.action_states, batch[ACTION], visual=policy._action_visual(encoded)
+                    encoded.action_states, batch[ACTION], **policy.action_head_inputs(batch, encoded)
                 ),
                 args.steps,
             ),

@@ -229,22 +229,18 @@ class MantisPolicy(PreTrainedPolicy):
         inputs = self.backbone.pack(primary, wrist, tasks, gap=self.config.gap if gap is None else gap)
         return self.backbone(inputs, **backbone_kwargs)
 
-    def _action_visual(self, encoded: BackboneOutput) -> Tensor | None:
-        """The visual tokens of the action head's skip path (`action_visual_skip`), else None."""
-        return encoded.visual_tokens.float() if self.config.action_visual_skip else None
-
-    @staticmethod
-    def _action_instruction(encoded: BackboneOutput) -> tuple[Tensor, Tensor] | None:
-        """The instruction states and validity of the action head's instruction path, else None."""
-        if encoded.instruction_states is None:
-            return None
-        return encoded.instruction_states.float(), encoded.instruction_valid
-
-    def _state(self, batch: dict) -> Tensor | None:
-        if not self.config.use_state:
-            return None
-        state = batch[OBS_STATE]
-        return state[:, 0] if state.ndim == 3 else state
+    def action_head_inputs(self, batch: dict, encoded: BackboneOutput) -> dict:
+        """What the action head reads besides the [ACT] states: the state token (`use_state`) and the skip paths'
+        visual tokens (`action_visual_skip`) and instruction states (`action_instruction_tokens`), None where off."""
+        instruction = None
+        if encoded.instruction_states is not None:
+            instruction = (encoded.instruction_states.float(), encoded.instruction_valid)
+        state = batch[OBS_STATE] if self.config.use_state else None
+        return {
+            "state": state[:, 0] if state is not None and state.ndim == 3 else state,
+            "visual": encoded.visual_tokens.float() if self.config.action_visual_skip else None,
+            "instruction": instruction,
+        }
 
     # ----------------------------------------------------------------------------------------------- training
 
@@ -271,9 +267,7 @@ class MantisPolicy(PreTrainedPolicy):
                 encoded.action_states.float(),
                 batch[ACTION],
                 batch.get(ACTION_IS_PAD),
-                state=self._state(batch),
-                visual=self._action_visual(encoded),
-                instruction=self._action_instruction(encoded),
+                **self.action_head_inputs(batch, encoded),
             )
             terms.append(self.config.action_loss_weight * action_loss)
             parts["loss_action"] = action_loss.item()
@@ -359,11 +353,7 @@ class MantisPolicy(PreTrainedPolicy):
         encoded = self._encode(batch, text_to_image_attention=attention)
         self.record_predicted_latents(encoded, envs)
         chunk = self.action_head.sample(
-            encoded.action_states.float(),
-            state=self._state(batch),
-            visual=self._action_visual(encoded),
-            instruction=self._action_instruction(encoded),
-            generator=generator,
+            encoded.action_states.float(), generator=generator, **self.action_head_inputs(batch, encoded)
         )
         return chunk, encoded.text_to_image_attention
 
