@@ -3,7 +3,9 @@
 The head is conditioned in context: the [ACT] hidden states of the backbone become prefix tokens (each
 carrying the diffusion-timestep embedding) in front of the noisy action tokens, and plain pre-LN transformer
 blocks (no adaLN) mix them by self-attention. Training is ε-MSE on a DDPM cosine schedule with 100 steps;
-inference is 10-step DDIM with η = 0. The layout follows the official Mantis/CogACT DiT one-to-one, so a
+inference is 10-step DDIM with η = 0. Beyond the official head (all off by default): the prefix can also hold the
+current frame's visual tokens and the instruction tokens' states (skip paths), the head can regress the clean chunk
+instead of ε (`prediction_type="sample"`), and DDIM can clip each step's clean-chunk estimate to [-1, 1]. The layout follows the official Mantis/CogACT DiT one-to-one, so a
 checkpoint converter only renames keys:
 
     x_embedder.linear        -> action_embedder
@@ -350,7 +352,7 @@ class DiTActionHead(nn.Module):
             for t in scheduler.timesteps:
                 model_in = x.repeat(2, 1, 1) if use_cfg else x
                 timesteps = t.to(device).expand(model_in.shape[0])
-                eps = self(
+                prediction = self(
                     model_in,
                     timesteps,
                     condition,
@@ -359,9 +361,9 @@ class DiTActionHead(nn.Module):
                     visual=visual,
                     instruction=instruction,
                 )
-                eps = eps.float()
+                prediction = prediction.float()
                 if use_cfg:
-                    eps_cond, eps_null = eps.chunk(2)
-                    eps = eps_null + guidance_scale * (eps_cond - eps_null)
-                x = scheduler.step(eps, t, x, eta=0.0).prev_sample
+                    conditional, null = prediction.chunk(2)
+                    prediction = null + guidance_scale * (conditional - null)
+                x = scheduler.step(prediction, t, x, eta=0.0).prev_sample
         return x
