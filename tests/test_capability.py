@@ -10,7 +10,7 @@ from policy_fixtures import FRONT, FRONT_SIZE, WRIST, WRIST_SIZE, tiny_config
 
 from lerobot_mantis.modeling_mantis import MantisPolicy
 
-STEPS, BATCH, SPEED = 150, 8, 0.8
+STEPS, BATCH, SPEED = 250, 8, 0.8
 
 
 def scenes(count: int, generator: torch.Generator, chunk_size: int) -> tuple[dict, torch.Tensor]:

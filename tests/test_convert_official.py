@@ -155,11 +155,20 @@ def legacy_backbone_state(vlm, tmp_path) -> dict[str, torch.Tensor]:
     return state
 
 
+# The official action head (what an official checkpoint holds): the tiny preset's from-scratch fields turned off.
+OFFICIAL_HEAD = dict(
+    action_visual_skip=False,
+    action_instruction_tokens=0,
+    action_prediction_type="epsilon",
+    action_clip_sample=False,
+)
+
+
 @pytest.fixture(scope="module")
 def source():
     """The tiny policy whose weights go into the official layout; every action-head weight is made non-trivial."""
     torch.manual_seed(0)
-    policy = MantisPolicy(tiny_config())
+    policy = MantisPolicy(tiny_config(**OFFICIAL_HEAD))
     with torch.no_grad():
         for param in policy.action_head.parameters():
             param.normal_(0.0, 0.2)
@@ -339,6 +348,7 @@ def test_architecture_is_read_from_the_shapes():
         "n_action_steps": 4,
         "use_dvf": False,
         "max_gap": 25,
+        **OFFICIAL_HEAD,  # whatever the template (here the tiny preset) says
     }
 
 

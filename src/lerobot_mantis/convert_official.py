@@ -143,7 +143,8 @@ def _count_indexed(state: dict[str, Tensor], pattern: str) -> int:
 
 def infer_architecture(state: dict[str, Tensor], config: MantisConfig, base_vocab_size: int) -> dict:
     """Config values that the converted tensors' shapes fix: action head size and chunk, connector depth,
-    max_gap (from the embedding rows), and whether the DVF head is there at all."""
+    max_gap (from the embedding rows), and whether the DVF head is there at all; and the official action head's
+    recipe (no skip paths, ε-prediction, no clipping)."""
     hidden = state["action_head.action_embedder.weight"].shape[0]
     chunk = state["action_head.pos_embed"].shape[0] - config.num_action_queries
     values = {
@@ -152,6 +153,11 @@ def infer_architecture(state: dict[str, Tensor], config: MantisConfig, base_voca
         "chunk_size": chunk,
         "n_action_steps": min(config.n_action_steps, chunk),
         "use_dvf": any(key.startswith("dvf_head.transformer.") for key in state),
+        # The official head: [ACT] states only, ε-prediction, unclipped DDIM, whatever the template says.
+        "action_visual_skip": False,
+        "action_instruction_tokens": 0,
+        "action_prediction_type": "epsilon",
+        "action_clip_sample": False,
     }
     if values["use_dvf"]:
         values["connector_num_layers"] = _count_indexed(
