@@ -13,6 +13,7 @@ from contextlib import nullcontext
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from transformers import (
     AutoProcessor,
@@ -445,7 +446,9 @@ class MantisBackbone(nn.Module):
         embeds = embeds.masked_scatter(
             (input_ids == self.image_token_id).unsqueeze(-1).expand_as(embeds), flat
         )
-        text, primary = self._text_and_primary(input_ids)
+        # Instruction and primary-image masks: only ATE's attention probe and the instruction path read them.
+        needs_text = text_to_image_attention or self.config.action_instruction_tokens > 0
+        text, primary = self._text_and_primary(input_ids) if needs_text else (None, None)
         probe = (
             _TextToImageAttention(
                 self._attention_modules(),
@@ -486,17 +489,17 @@ class MantisBackbone(nn.Module):
             instruction_valid=instruction_valid,
         )
 
-    def _instruction_states(self, hidden: Tensor, text: Tensor) -> tuple[Tensor | None, Tensor | None]:
+    def _instruction_states(self, hidden: Tensor, text: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
         """The last-layer states at the first `action_instruction_tokens` instruction positions of `text` (B, S),
         right-padded with zeros, and their validity; (None, None) when that count is 0."""
         count = self.config.action_instruction_tokens
-        if count == 0:
+        if text is None or count == 0:
             return None, None
         index, valid = _positions(text)
         index, valid = index[:, :count], valid[:, :count]
         states = hidden.gather(1, index[..., None].expand(-1, -1, hidden.shape[-1])) * valid[..., None]
         missing = count - index.shape[1]
         if missing > 0:
-            states = torch.nn.functional.pad(states, (0, 0, 0, missing))
-            valid = torch.nn.functional.pad(valid, (0, missing))
+            states = F.pad(states, (0, 0, 0, missing))
+            valid = F.pad(valid, (0, missing))
         return states, valid

@@ -5,6 +5,7 @@
 """
 
 import torch
+from lerobot.utils.constants import ACTION
 from torch import Tensor
 
 
@@ -33,7 +34,6 @@ def conditioning_report(policy, batch: dict, image_keys: list[str], seed: int = 
     change of the chunk per probe, its ratio to the noise-seed change, the MSE to the ground-truth chunk for the
     true and for each shuffled input, and the relative spread of the visual tokens and [ACT] states.
     """
-    from lerobot.utils.constants import ACTION
 
     def predict(inputs: dict, noise_seed: int) -> Tensor:
         generator = torch.Generator(device=policy.config.device).manual_seed(noise_seed)
