@@ -37,6 +37,15 @@ def load_batch(dataset_root: Path, frames: int, seed: int, preprocessor, config)
     return preprocessor(batch)
 
 
+def load_policy(policy_path: Path) -> tuple:
+    """A checkpoint's policy (eval mode, on the CPU) and its saved pre- and postprocessor."""
+    config = PreTrainedConfig.from_pretrained(policy_path)
+    config.device = "cpu"
+    policy = get_policy_class(config.type).from_pretrained(policy_path, config=config).eval()
+    preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(policy_path))
+    return policy, preprocessor, postprocessor
+
+
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -47,10 +56,8 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
-    config = PreTrainedConfig.from_pretrained(args.policy_path)
-    config.device = "cpu"
-    policy = get_policy_class(config.type).from_pretrained(args.policy_path, config=config).eval()
-    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(args.policy_path))
+    policy, preprocessor, _ = load_policy(args.policy_path)
+    config = policy.config
     batch = load_batch(args.dataset_root, args.frames, args.seed, preprocessor, config)
     report = conditioning_report(policy, batch, list(config.image_features), seed=args.seed)
     report = {"policy_path": str(args.policy_path), "dataset_root": str(args.dataset_root), **report}

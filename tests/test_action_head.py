@@ -273,3 +273,42 @@ def test_instruction_tokens_condition_the_chunk_and_padded_ones_are_ignored():
     padding_changed[~valid] = 100.0
     same = head.sample(condition, instruction=(padding_changed, valid), generator=gen())
     assert torch.allclose(sampled, same, atol=1e-5)
+
+
+def test_instruction_modulation_starts_as_the_plain_head_and_conditions_every_block():
+    plain = randomize_output_layer(tiny_head(num_instruction_tokens=4))
+    modulated = tiny_head(num_instruction_tokens=4, instruction_modulation=True)
+    missing = modulated.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert missing and all(k.startswith(("modulation_embedder.", "block_modulations.")) for k in missing)
+    condition, actions = batch(2)
+    states = torch.randn(2, 4, COND_DIM, generator=gen(3))
+    valid = torch.tensor([[True, True, False, False], [True, True, True, False]])
+    sampled = plain.sample(condition, instruction=(states, valid), generator=gen())
+    assert torch.allclose(sampled, modulated.sample(condition, instruction=(states, valid), generator=gen()))
+
+    # With the instruction prefix tokens silenced, only the modulation can carry the instruction.
+    with torch.no_grad():
+        for head in (plain, modulated):
+            head.instruction_embedder.weight.zero_()
+        for linear in modulated.block_modulations:
+            linear.weight.normal_(std=0.1)
+    other_words = states.clone()
+    other_words[:, 0] += 1.0
+    for head, reads_instruction in ((plain, False), (modulated, True)):
+        first = head.sample(condition, instruction=(states, valid), generator=gen())
+        second = head.sample(condition, instruction=(other_words, valid), generator=gen())
+        assert torch.allclose(first, second, atol=1e-6) != reads_instruction
+    padding_changed = states.clone()
+    padding_changed[~valid] = 100.0
+    assert torch.allclose(
+        modulated.sample(condition, instruction=(states, valid), generator=gen()),
+        modulated.sample(condition, instruction=(padding_changed, valid), generator=gen()),
+        atol=1e-5,
+    )
+    assert torch.isfinite(modulated.loss(condition, actions, instruction=(states, valid), generator=gen()))
+    try:
+        tiny_head(instruction_modulation=True)
+    except ValueError as err:
+        assert "instruction_modulation needs num_instruction_tokens > 0" in str(err)
+    else:
+        raise AssertionError("modulation without instruction tokens was accepted")

@@ -158,7 +158,10 @@ def legacy_backbone_state(vlm, tmp_path) -> dict[str, torch.Tensor]:
 # The official action head (what an official checkpoint holds): the tiny preset's from-scratch fields turned off.
 OFFICIAL_HEAD = dict(
     action_visual_skip=False,
+    action_wrist_skip=False,
     action_instruction_tokens=0,
+    action_instruction_source="last_layer",
+    action_instruction_modulation=False,
     action_prediction_type="epsilon",
     action_clip_sample=False,
 )

@@ -9,6 +9,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from fresh_python import run_without_mujoco_gl
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.envs.utils import env_to_policy_features, preprocess_observation
 from lerobot_eval_rollout import ScriptedExperts, eval_rollout
@@ -194,3 +195,14 @@ def test_lerobot_cli_discovers_the_fetch_env(script):
     assert result.returncode == 0, result.stderr[-2000:]
     assert "FetchEnv ['env']" in result.stdout
     assert "--env.instruction_set" in result.stdout
+
+
+@pytest.mark.slow
+def test_env_factory_defaults_to_headless_rendering_when_mujoco_gl_is_unset():
+    """Importing the plugin leaves MUJOCO_GL alone; building a Fetch env sets the headless default before mujoco loads."""
+    code = (
+        "import os; from lerobot_mantis.envs import make_fetch_env; assert 'MUJOCO_GL' not in os.environ; "
+        "env = make_fetch_env('FetchReach-v4'); observation, _ = env.reset(seed=0); env.close(); "
+        "print(os.environ['MUJOCO_GL'], observation['pixels']['front'].max() > 0)"
+    )
+    assert run_without_mujoco_gl(code)[-2:] == ["egl", "True"]

@@ -12,6 +12,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot_eval_rollout import ScriptedExperts, eval_rollout
 
 from lerobot_mantis.envs import MULTI_OBJECT_TASKS, STATE_DIMS, FetchEnv, make_fetch_env
+from lerobot_mantis.envs.fetch_multi import block_positions, destination_positions
 from lerobot_mantis.envs.instructions import (
     MULTI_OBJECT_INSTRUCTION_SETS,
     MULTI_OBJECT_INSTRUCTIONS,
@@ -252,6 +253,16 @@ def test_expert_success_rate(task):
 
 
 @pytest.mark.slow
+def test_block_and_destination_positions_are_read_from_the_state(state_env):
+    observation, _ = state_env.reset(seed=5)
+    sim = state_env.unwrapped
+    state = observation["observation"]
+    np.testing.assert_allclose(block_positions(state), sim._object_positions(), atol=1e-6)
+    destinations = np.array([sim.data.site(name).xpos for name in sim.destination_names])
+    np.testing.assert_allclose(destination_positions(state), destinations, atol=1e-6)
+    assert block_positions(np.stack([state, state])).shape == (2, 3, 3)
+
+
 def test_pixel_env_keeps_the_observation_contract_without_the_goal_in_the_state():
     env = make_fetch_env(PUSH, front_size=96, wrist_size=48, instruction_set="paraphrase")
     try:

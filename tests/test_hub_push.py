@@ -2,7 +2,9 @@
 end-of-training push (weights, config, both processors and the card) checked on the stand-in's side."""
 
 import json
+import shutil
 import sys
+from pathlib import PureWindowsPath
 
 import pytest
 import torch
@@ -45,6 +47,17 @@ def pretrained(policy, tmp_path_factory):
     train = {"dataset": {"repo_id": "local/reach"}, "env": {"type": "fetch"}, "steps": 800, "batch_size": 8}
     (folder / "train_config.json").write_text(json.dumps(train))
     return folder
+
+
+def absolute_paths(value) -> list[str]:
+    """The strings in JSON data that are absolute local paths."""
+    if isinstance(value, dict):
+        return [path for item in value.values() for path in absolute_paths(item)]
+    if isinstance(value, list):
+        return [path for item in value for path in absolute_paths(item)]
+    if isinstance(value, str) and (value.startswith(("/", "~")) or PureWindowsPath(value).is_absolute()):
+        return [value]
+    return []
 
 
 def hub_client_env(hub: HubStandIn, tmp_path) -> dict:
@@ -129,6 +142,41 @@ def test_publish_to_a_local_folder_gives_a_loadable_policy(policy, pretrained, t
         publish(pretrained, repo_id="a/b", local_dir=target)
 
 
+def test_published_train_config_holds_no_absolute_local_path(pretrained, tmp_path):
+    folder = shutil.copytree(pretrained, tmp_path / "pretrained_model")
+    train = json.loads((folder / "train_config.json").read_text())
+    train["dataset"]["root"] = "/home/alice/data/fetch_push"
+    train["output_dir"] = str(tmp_path / "outputs" / "train" / "mantis_push")
+    train["policy"] = {
+        "pretrained_path": "C:\\Users\\alice\\ckpt\\pretrained_model",
+        "language_data_path": "data/qa",
+    }
+    (folder / "train_config.json").write_text(json.dumps(train))
+    target = tmp_path / "exported"
+    publish(folder, local_dir=target)
+    published = json.loads((target / "train_config.json").read_text())
+    assert absolute_paths(published) == []
+    assert published["dataset"] == {"repo_id": "local/reach", "root": "<local>/fetch_push"}
+    assert published["output_dir"] == "<local>/mantis_push"
+    assert published["policy"] == {
+        "pretrained_path": "<local>/pretrained_model",
+        "language_data_path": "data/qa",
+    }
+    assert published["steps"] == 800
+    assert "are published as `<local>/<last folder name>`" in (target / "README.md").read_text()
+
+
+def test_a_folder_whose_preprocessor_lost_its_normalizer_is_not_published(pretrained, tmp_path):
+    folder = shutil.copytree(pretrained, tmp_path / "pretrained_model")
+    processor = folder / "policy_preprocessor.json"
+    saved = json.loads(processor.read_text())
+    saved["steps"] = [step for step in saved["steps"] if step["registry_name"] != "normalizer_processor"]
+    processor.write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match=f"{processor} has no 'normalizer_processor' step"):
+        publish(folder, local_dir=tmp_path / "exported")
+    assert not (tmp_path / "exported").exists()
+
+
 @pytest.mark.slow
 def test_lerobot_train_pushes_weights_config_processors_and_card(tmp_path):
     dataset = tiny_dataset(tmp_path / "reach")
@@ -157,7 +205,10 @@ def test_lerobot_train_pushes_weights_config_processors_and_card(tmp_path):
     readme = files["README.md"].decode()
     assert readme.startswith("---\n") and "# Mantis — standin-user/mantis-tiny-reach" in readme
     assert f"Repository: `{DATASET_REPO_ID}`" in readme and "Episodes: 2, frames: 24" in readme
-    assert "| steps | 2 |" in readme and "| optimizer | adamw |" in readme
+    assert "| steps | 2 |" in readme and "| optimizer | mantis_adamw |" in readme
+    train = json.loads(files["train_config.json"])
+    assert absolute_paths(train) == [] and train["dataset"]["root"] == "<local>/reach"
+    assert "are published as `<local>/<last folder name>`" in readme
     # Three commits: the policy (weights, config, train config, card) and each processor.
     assert [sorted(c["files"]) for c in hub.commits][0] == [
         "README.md",

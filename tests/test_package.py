@@ -3,6 +3,7 @@
 import importlib
 import importlib.metadata
 
+from fresh_python import run_without_mujoco_gl
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.import_utils import register_third_party_plugins
@@ -18,3 +19,15 @@ def test_lerobot_discovery_registers_policy_and_env_types():
     register_third_party_plugins()
     assert PreTrainedConfig.get_choice_class("mantis").__name__ == "MantisConfig"
     assert EnvConfig.get_choice_class("fetch").__name__ == "FetchEnv"
+
+
+def test_importing_the_plugin_registers_no_optimizer_hook_and_leaves_mujoco_gl_alone():
+    """Every LeRobot CLI imports every installed plugin, so importing Mantis must only register its classes."""
+    code = (
+        "import os; from torch.optim import optimizer as o; "
+        "hooks = lambda: len(o._global_optimizer_pre_hooks) + len(o._global_optimizer_post_hooks); before = hooks(); "
+        "from lerobot.utils.import_utils import register_third_party_plugins; register_third_party_plugins(); "
+        "import lerobot_mantis.modeling_mantis, lerobot_mantis.record, lerobot_mantis.hub; "
+        "print(hooks() - before, os.environ.get('MUJOCO_GL'))"
+    )
+    assert run_without_mujoco_gl(code)[-2:] == ["0", "None"]

@@ -305,3 +305,58 @@ def test_instruction_path_reads_the_instruction_tokens_states():
     assert encoded.instruction_valid.sum(1).tolist() == [min(4, n) for n in lengths]
     assert encoded.instruction_states.shape == (2, 4, policy.backbone.hidden_size)
     assert not encoded.instruction_states[~encoded.instruction_valid].any()  # padding is zeros
+
+
+def test_wrist_skip_appends_the_wrist_images_tokens_to_the_visual_skip_path():
+    torch.manual_seed(0)
+    policy = MantisPolicy(tiny_config(action_visual_skip=True, action_wrist_skip=True)).eval()
+    primary, wrist = policy.backbone.num_primary_tokens, policy.backbone.num_wrist_tokens
+    assert policy.action_head.num_visual_tokens == primary + wrist
+    batch = inference_batch(2)
+    visual = policy.action_head_inputs(batch, policy._encode(batch))["visual"]
+    moved = {**batch, WRIST: batch[WRIST].roll(1, 0)}
+    moved_visual = policy.action_head_inputs(moved, policy._encode(moved))["visual"]
+    assert visual.shape == (2, primary + wrist, policy.backbone.hidden_size)
+    assert torch.allclose(visual[:, :primary], moved_visual[:, :primary])
+    assert torch.allclose(visual[:, primary:].roll(1, 0), moved_visual[:, primary:])
+    without = MantisPolicy(tiny_config(action_visual_skip=True, action_wrist_skip=False))
+    assert without.action_head.num_visual_tokens == primary
+
+
+def test_skip_and_modulation_fields_that_need_another_field_say_which():
+    for overrides, needed in (
+        (
+            dict(action_instruction_modulation=True, action_instruction_tokens=0),
+            "action_instruction_tokens > 0",
+        ),
+        (dict(action_wrist_skip=True, action_visual_skip=False), "action_visual_skip=true"),
+    ):
+        try:
+            MantisConfig(**overrides)
+        except ValueError as err:
+            assert needed in str(err)
+        else:
+            raise AssertionError(f"{overrides} was accepted")
+
+
+def test_embedding_instruction_source_reads_the_instruction_tokens_own_embeddings():
+    torch.manual_seed(0)
+    policy = MantisPolicy(
+        tiny_config(action_instruction_source="embedding", action_instruction_tokens=8)
+    ).eval()
+    batch = inference_batch(2)
+    batch["task"] = ["put the red block in the left zone", "put the blue block"]
+    encoded = policy._encode(batch)
+    tokenizer = policy.backbone.processor.tokenizer
+    rows = policy.backbone.vlm.model.get_input_embeddings().weight
+    for i, task in enumerate(batch["task"]):
+        ids = tokenizer(task, add_special_tokens=False).input_ids[:8]
+        expected = torch.nn.functional.rms_norm(rows[ids], (rows.shape[1],))
+        assert torch.allclose(encoded.instruction_states[i, : len(ids)], expected, atol=1e-5)
+        assert encoded.instruction_valid[i].sum() == len(ids)
+    try:
+        MantisConfig(action_instruction_source="first_layer")
+    except ValueError as err:
+        assert "action_instruction_source must be one of ('last_layer', 'embedding')" in str(err)
+    else:
+        raise AssertionError("an unknown instruction source was accepted")

@@ -1,5 +1,6 @@
 """`mantis-record` / `record_dataset`: the LeRobotDataset it writes, bad input and interrupt safety."""
 
+import os
 import re
 import signal
 import subprocess
@@ -103,6 +104,30 @@ def test_existing_root_is_refused_and_left_untouched(tmp_path, capsys):
     assert [path.name for path in tmp_path.iterdir()] == ["dataset"]
 
 
+@pytest.fixture
+def read_only_folder(tmp_path):
+    """A folder in which nothing can be created, not even by root (made immutable when the tests run as root)."""
+    folder = tmp_path / "read_only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    as_root = os.geteuid() == 0
+    if as_root and subprocess.run(["chattr", "+i", str(folder)], capture_output=True).returncode != 0:
+        pytest.skip("running as root and chattr +i is unavailable: no folder is read-only for this process")
+    yield folder
+    if as_root:
+        subprocess.run(["chattr", "-i", str(folder)], check=True)
+    folder.chmod(0o755)
+
+
+def test_read_only_root_is_a_one_line_error(read_only_folder, capsys):
+    root = read_only_folder / "dataset"
+    assert main(["--task", TASK, "--episodes", "1", "--root", str(root)]) == 2
+    error = capsys.readouterr().err
+    assert error.startswith(f"mantis-record: error: Cannot write the dataset to {root} (")
+    assert error.count("\n") == 1 and "pass a --root in a folder you can write to" in error
+    assert not any(read_only_folder.iterdir())
+
+
 @pytest.mark.parametrize(
     ("task", "episodes", "message"),
     [("FetchSlide-v4", 1, "Valid tasks: FetchReach-v4"), (TASK, 0, "episodes must be a positive")],
@@ -131,6 +156,16 @@ def test_failed_episodes_are_dropped_unless_kept(tmp_path):
 
 
 @pytest.mark.slow
+def test_no_successful_episode_is_a_one_line_error(tmp_path, capsys):
+    # Three steps are too few to pick and place.
+    arguments = ["--task", TASK, "--episodes", "1", "--episode-length", "3"]
+    assert main([*arguments, "--root", str(tmp_path / "dataset")]) == 2
+    last_line = capsys.readouterr().err.splitlines()[-1]  # after the progress bar
+    assert last_line.startswith(f"mantis-record: error: The {TASK} expert solved none of the 1 episodes")
+    assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
 def test_error_mid_recording_leaves_nothing(tmp_path, monkeypatch):
     save_episode = LeRobotDataset.save_episode
     saved = []
@@ -148,7 +183,11 @@ def test_error_mid_recording_leaves_nothing(tmp_path, monkeypatch):
 
 
 @pytest.mark.slow
-def test_ctrl_c_keeps_the_finished_episodes(tmp_path):
+@pytest.mark.parametrize(
+    ("signum", "return_code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"]
+)
+def test_an_interrupt_keeps_the_finished_episodes(tmp_path, signum, return_code):
+    """Ctrl-C, or SIGTERM as `timeout` and job schedulers send it, to a real recorder process."""
     root = tmp_path / "dataset"
     log_path = tmp_path / "stderr.txt"
     command = [str(Path(sys.executable).parent / "mantis-record"), "--task", "FetchReach-v4"]
@@ -161,10 +200,9 @@ def test_ctrl_c_keeps_the_finished_episodes(tmp_path):
             if done and max(done) >= 2:
                 break
             time.sleep(0.2)
-        process.send_signal(signal.SIGINT)
-        return_code = process.wait(timeout=120)
+        process.send_signal(signum)
+        assert process.wait(timeout=120) == return_code, log_path.read_text()[-2000:]
 
-    assert return_code == 130, log_path.read_text()[-2000:]
     dataset = LeRobotDataset("local/dataset", root=root)
     assert 2 <= dataset.num_episodes < 500
     assert dataset.num_frames == 50 * dataset.num_episodes

@@ -4,9 +4,10 @@ The head is conditioned in context: the [ACT] hidden states of the backbone beco
 carrying the diffusion-timestep embedding) in front of the noisy action tokens, and plain pre-LN transformer
 blocks (no adaLN) mix them by self-attention. Training is ε-MSE on a DDPM cosine schedule with 100 steps;
 inference is 10-step DDIM with η = 0. Beyond the official head (all off by default): the prefix can also hold the
-current frame's visual tokens and the instruction tokens' states (skip paths), the head can regress the clean chunk
-instead of ε (`prediction_type="sample"`), and DDIM can clip each step's clean-chunk estimate to [-1, 1]. The layout follows the official Mantis/CogACT DiT one-to-one, so a
-checkpoint converter only renames keys:
+current frame's visual tokens and the instruction tokens' states (skip paths), the mean instruction state can
+modulate every block (adaLN shift / scale / gate), the head can regress the clean chunk instead of ε
+(`prediction_type="sample"`), and DDIM can clip each step's clean-chunk estimate to [-1, 1]. The layout follows the
+official Mantis/CogACT DiT one-to-one, so a checkpoint converter only renames keys:
 
     x_embedder.linear        -> action_embedder
     t_embedder.mlp.0 / .2    -> timestep_embedder.linear_1 / .linear_2
@@ -52,6 +53,24 @@ def _dit_block(hidden_size: int, num_heads: int, mlp_ratio: float) -> nn.Transfo
     return block
 
 
+def _modulated_block(
+    block: nn.TransformerEncoderLayer, x: Tensor, key_padding_mask: Tensor | None, modulation: Tensor
+) -> Tensor:
+    """One DiT block with adaLN modulation: (B, 6·H) shift, scale and gate of the attention and MLP branches,
+    zero meaning the plain block."""
+    shift1, scale1, gate1, shift2, scale2, gate2 = modulation[:, None].chunk(6, dim=-1)
+    h = block.norm1(x) * (1 + scale1) + shift1
+    x = x + (1 + gate1) * block.self_attn(h, h, h, key_padding_mask=key_padding_mask, need_weights=False)[0]
+    h = block.norm2(x) * (1 + scale2) + shift2
+    return x + (1 + gate2) * block.linear2(block.activation(block.linear1(h)))
+
+
+def _masked_mean(states: Tensor, valid: Tensor) -> Tensor:
+    """(B, N, D) states averaged over their (B, N) valid positions; zeros where none is valid."""
+    weights = valid.to(states.dtype)[..., None]
+    return (states * weights).sum(1) / weights.sum(1).clamp_min(1.0)
+
+
 def _repeat(instruction: tuple[Tensor, Tensor] | None, times: int) -> tuple[Tensor, Tensor] | None:
     """The instruction states and validity tiled `times` along the batch."""
     if instruction is None:
@@ -84,6 +103,7 @@ class DiTActionHead(nn.Module):
         state_dim: int | None = None,
         num_visual_tokens: int = 0,
         num_instruction_tokens: int = 0,
+        instruction_modulation: bool = False,
         prediction_type: str = "epsilon",
         clip_sample: bool = False,
     ):
@@ -92,6 +112,8 @@ class DiTActionHead(nn.Module):
             raise ValueError(f"condition_dropout must be in [0, 1], got {condition_dropout}")
         if prediction_type not in PREDICTION_TYPES:
             raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
+        if instruction_modulation and not num_instruction_tokens:
+            raise ValueError("instruction_modulation needs num_instruction_tokens > 0")
         if repeated_diffusion_steps < 1:
             raise ValueError(f"repeated_diffusion_steps must be >= 1, got {repeated_diffusion_steps}")
         self.condition_dim = condition_dim
@@ -117,6 +139,14 @@ class DiTActionHead(nn.Module):
         self.visual_embedder = nn.Linear(condition_dim, hidden_size) if num_visual_tokens else None
         # The instruction skip path: the backbone's last-layer states of the instruction tokens (padded ones masked).
         self.instruction_embedder = nn.Linear(condition_dim, hidden_size) if num_instruction_tokens else None
+        # Instruction modulation: the mean instruction state plus the timestep embedding give every block a shift,
+        # scale and gate (adaLN); zero-initialised, so training starts from the plain in-context head.
+        self.modulation_embedder = nn.Linear(condition_dim, hidden_size) if instruction_modulation else None
+        self.block_modulations = (
+            nn.ModuleList(nn.Linear(hidden_size, 6 * hidden_size) for _ in range(num_layers))
+            if instruction_modulation
+            else None
+        )
         self.null_condition = nn.Parameter(torch.empty(1, condition_dim))
         self.num_prefix_tokens = (
             num_condition_tokens
@@ -165,10 +195,18 @@ class DiTActionHead(nn.Module):
             self.timestep_embedder.linear_1,
             self.timestep_embedder.linear_2,
         ]
-        optional = (self.state_embedder, self.visual_embedder, self.instruction_embedder)
+        optional = (
+            self.state_embedder,
+            self.visual_embedder,
+            self.instruction_embedder,
+            self.modulation_embedder,
+        )
         embedders += [e for e in optional if e is not None]
         for linear in embedders:
             nn.init.normal_(linear.weight, std=0.02)
+        for linear in self.block_modulations or ():
+            nn.init.zeros_(linear.weight)
+            nn.init.zeros_(linear.bias)
         nn.init.normal_(self.null_condition, std=0.02)
         nn.init.zeros_(self.final_proj.weight)
         nn.init.zeros_(self.final_proj.bias)
@@ -237,6 +275,7 @@ class DiTActionHead(nn.Module):
                 if drop_condition is not None:
                     visual = visual.masked_fill(drop_condition[:, None, None], 0.0)
                 prefix.append(self.visual_embedder(visual) + t_emb)
+            modulation = None
             hidden = torch.zeros(
                 noisy_actions.shape[0],
                 self.num_prefix_tokens + self.chunk_size,
@@ -251,13 +290,18 @@ class DiTActionHead(nn.Module):
                 hidden[
                     :, self.num_prefix_tokens - self.num_instruction_tokens : self.num_prefix_tokens
                 ] = ~valid
+                if self.modulation_embedder is not None:
+                    modulation = F.silu(self.modulation_embedder(_masked_mean(states, valid)) + t_emb[:, 0])
             x = torch.cat([*prefix, self.action_embedder(noisy_actions.to(dtype))], dim=1) + self.pos_embed
 
             if action_is_pad is not None:
                 hidden[:, self.num_prefix_tokens :] = action_is_pad.bool()
             key_padding_mask = hidden if hidden.any() else None
-            for block in self.blocks:
-                x = block(x, src_key_padding_mask=key_padding_mask)
+            for i, block in enumerate(self.blocks):
+                if modulation is None:
+                    x = block(x, src_key_padding_mask=key_padding_mask)
+                else:
+                    x = _modulated_block(block, x, key_padding_mask, self.block_modulations[i](modulation))
             return self.final_proj(self.final_norm(x[:, -self.chunk_size :]))
 
     def loss(

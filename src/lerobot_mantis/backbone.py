@@ -90,10 +90,12 @@ class BackboneOutput:
     # (B, Np) instruction-text -> primary-image attention, averaged over the chosen layers, heads and text tokens
     # (row-major over primary_grid); only computed when asked for (ATE).
     text_to_image_attention: Tensor | None = None
-    # (B, N, D) last-layer states of the first N instruction tokens and their (B, N) validity, N =
-    # action_instruction_tokens (only when that is > 0).
+    # (B, N, D) states of the first N instruction tokens (last layer or input embeddings, per
+    # action_instruction_source) and their (B, N) validity, N = action_instruction_tokens (only when that is > 0).
     instruction_states: Tensor | None = None
     instruction_valid: Tensor | None = None
+    # (B, Nw, D) wrist-image tokens as they enter the LLM, when the prompt holds a wrist image.
+    wrist_tokens: Tensor | None = None
 
 
 def _positions(mask: Tensor) -> tuple[Tensor, Tensor]:
@@ -301,6 +303,12 @@ class MantisBackbone(nn.Module):
         rows, cols = self.image_layout(self.config.primary_image_size, self.config.primary_image_size)[1]
         return rows * cols
 
+    @property
+    def num_wrist_tokens(self) -> int:
+        """LLM tokens of one wrist image at `wrist_image_size`."""
+        rows, cols = self.image_layout(self.config.wrist_image_size, self.config.wrist_image_size)[1]
+        return rows * cols
+
     def prompt(self, instruction: str, gap: int, with_wrist: bool) -> str:
         """The full text of one sample: chat template with the image placeholders, then the meta queries."""
         ids = self.processor.tokenizer(instruction, add_special_tokens=False).input_ids
@@ -478,7 +486,11 @@ class MantisBackbone(nn.Module):
             input_ids, torch.tensor(self.gap_ids + self.latent_ids, device=input_ids.device)
         )
         action_mask = torch.isin(input_ids, torch.tensor(self.action_ids, device=input_ids.device))
-        instruction_states, instruction_valid = self._instruction_states(hidden, text)
+        # "embedding": the instruction tokens' own input embeddings, RMS-normalised to the scale of the last layer's.
+        source = (
+            hidden if self.config.action_instruction_source == "last_layer" else F.rms_norm(embeds, (width,))
+        )
+        instruction_states, instruction_valid = self._instruction_states(source, text)
         return BackboneOutput(
             visual_tokens=torch.stack(image_embeds[::images_per_sample]),
             foresight_states=hidden[foresight_mask].view(batch, -1, width),
@@ -487,10 +499,11 @@ class MantisBackbone(nn.Module):
             text_to_image_attention=probe.result if text_to_image_attention else None,
             instruction_states=instruction_states,
             instruction_valid=instruction_valid,
+            wrist_tokens=torch.stack(image_embeds[1::2]) if images_per_sample == 2 else None,
         )
 
     def _instruction_states(self, hidden: Tensor, text: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
-        """The last-layer states at the first `action_instruction_tokens` instruction positions of `text` (B, S),
+        """The states `hidden` (B, S, D) at the first `action_instruction_tokens` instruction positions of `text` (B, S),
         right-padded with zeros, and their validity; (None, None) when that count is 0."""
         count = self.config.action_instruction_tokens
         if text is None or count == 0:

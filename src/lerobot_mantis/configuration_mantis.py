@@ -10,16 +10,16 @@ from dataclasses import dataclass, field
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
-from lerobot.optim.optimizers import AdamWConfig
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from .training_stages import get_stage
+from .training_stages import MantisAdamWConfig, get_stage
 
 PAPER_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
 PAPER_SANA = "Efficient-Large-Model/Sana_600M_512px_diffusers"
 INFERENCE_MODES = ("chunk", "temporal_ensemble", "adaptive")
 DTYPES = ("float32", "bfloat16")
+INSTRUCTION_SOURCES = ("last_layer", "embedding")
 
 
 @PreTrainedConfig.register_subclass("mantis")
@@ -119,11 +119,26 @@ class MantisConfig(PreTrainedConfig):
     # the image tokens like a bag, and Qwen2.5-VL has no absolute position embedding to break the tie. A
     # pretrained backbone has learned to localise, so the paper reads [ACT] alone.
     action_visual_skip: bool = False
+    # The visual skip path also carries the wrist image's tokens (needs action_visual_skip and a wrist camera). The
+    # wrist view shows the block between the fingers, which is what a grasp from pixels has to get right. Opt-in:
+    # no measured gain yet (pixels-only FetchPickAndPlace-v4 stayed at the floor at 1000 steps).
+    action_wrist_skip: bool = False
     # The action head also attends to the LLM's last-layer states of the first N instruction tokens (0 = off, the
     # paper). The [ACT] queries of a random-init backbone average the whole prompt, in which the words that tell
     # one target from another ("red", "left") weigh little next to the image tokens; the instruction tokens' own
     # states still carry them.
     action_instruction_tokens: int = 0
+    # Which states of the instruction tokens that path reads: "last_layer" (the LLM's output) or "embedding" (the
+    # tokens' input embeddings, RMS-normalised). In a random-init LLM the text tokens attend to image tokens of 20x
+    # their embeddings' norm, and within 500 training steps the last-layer states of "red" and "blue" differ by
+    # 0.5 %: the words are lost before the head could learn to use them. Their embeddings stay distinct. A
+    # pretrained LLM's last layer carries the meaning in context. Opt-in, like modulation below.
+    action_instruction_source: str = "last_layer"
+    # The instruction also scales and shifts every DiT block (adaLN modulation from the mean of those instruction
+    # states; needs action_instruction_tokens > 0). "Which block" is a product of instruction and state, and the
+    # in-context head learns it slowly: on a head-only task naming one of 3 blocks in the state, 38 % after 1000
+    # steps against 82 % with modulation. Opt-in: it has not yet raised FetchPickPlaceZones-v0 success (README).
+    action_instruction_modulation: bool = False
     # What the DiT predicts: "epsilon" (the paper) or "sample" (the clean chunk). ε-MSE weights each noise level's
     # chunk error by its SNR, so the high-noise levels, where only the condition tells the chunk, barely count;
     # a head trained from scratch then learns to ignore its condition. "sample" weights them all alike.
@@ -194,6 +209,21 @@ class MantisConfig(PreTrainedConfig):
         if self.action_instruction_tokens < 0:
             raise ValueError(
                 f"--policy.action_instruction_tokens must be >= 0 (0 turns it off), got {self.action_instruction_tokens}."
+            )
+        if self.action_instruction_source not in INSTRUCTION_SOURCES:
+            raise ValueError(
+                f"--policy.action_instruction_source must be one of {INSTRUCTION_SOURCES}, "
+                f"got {self.action_instruction_source!r}."
+            )
+        if self.action_instruction_modulation and self.action_instruction_tokens == 0:
+            raise ValueError(
+                "--policy.action_instruction_modulation needs the instruction states: set "
+                "--policy.action_instruction_tokens > 0 (or turn modulation off)."
+            )
+        if self.action_wrist_skip and not self.action_visual_skip:
+            raise ValueError(
+                "--policy.action_wrist_skip extends the visual skip path: set --policy.action_visual_skip=true "
+                "(or turn action_wrist_skip off)."
             )
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}.")
@@ -297,7 +327,11 @@ class MantisConfig(PreTrainedConfig):
                     f"available cameras: {sorted(images)}."
                 )
         if self.use_state and self.robot_state_feature is None:
-            raise ValueError(f"--policy.use_state=true needs a '{OBS_STATE}' input feature.")
+            raise ValueError(
+                f"--policy.use_state=true needs a '{OBS_STATE}' input feature but the dataset/env has none (its "
+                f"features: {sorted(self.input_features)}): use one that records the state, or set "
+                "--policy.use_state=false."
+            )
         if self.action_feature is None:
             raise ValueError(f"Mantis needs an '{ACTION}' output feature.")
 
@@ -310,8 +344,8 @@ class MantisConfig(PreTrainedConfig):
         state = self.robot_state_feature
         return state.shape[0] if (self.use_state and state is not None) else None
 
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(
+    def get_optimizer_preset(self) -> MantisAdamWConfig:
+        return MantisAdamWConfig(
             lr=self.optimizer_lr,
             betas=self.optimizer_betas,
             eps=self.optimizer_eps,

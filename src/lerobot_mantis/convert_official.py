@@ -155,7 +155,10 @@ def infer_architecture(state: dict[str, Tensor], config: MantisConfig, base_voca
         "use_dvf": any(key.startswith("dvf_head.transformer.") for key in state),
         # The official head: [ACT] states only, ε-prediction, unclipped DDIM, whatever the template says.
         "action_visual_skip": False,
+        "action_wrist_skip": False,
         "action_instruction_tokens": 0,
+        "action_instruction_source": "last_layer",
+        "action_instruction_modulation": False,
         "action_prediction_type": "epsilon",
         "action_clip_sample": False,
     }

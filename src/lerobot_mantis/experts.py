@@ -13,6 +13,8 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
+from lerobot_mantis.envs.fetch import use_headless_gl
+
 GAIN = 10.0  # action per metre of position error: saturates (5 cm/step) beyond 10 cm
 BLOCK_HALF_SIZE = 0.025
 OPEN, CLOSED = 1.0, -1.0
@@ -186,6 +188,7 @@ def expert_success_rate(
     task: str, seeds: Iterable[int], episode_length: int = 50, progress: bool = False
 ) -> float:
     """Fraction of `seeds` whose episode ends with the goal reached, on a state-only (unrendered) env."""
+    use_headless_gl()  # mujoco picks its renderer when first imported, and a pixel env may follow in this process
     import gymnasium_robotics  # noqa: F401  (registers the Fetch ids)
 
     expert = make_expert(task)

@@ -7,29 +7,38 @@
     mantis-push outputs/train/.../checkpoints/last/pretrained_model --repo-id user/mantis-fetch \\
         [--eval-info outputs/eval/.../eval_info.json] [--foresight-metrics outputs/foresight/metrics.json]
     mantis-push .../pretrained_model --local-dir exported/mantis-fetch
+
+Both publish ``train_config.json`` with every absolute local path in it (dataset root, output folder, checkpoint to
+fine-tune from, ...) replaced by ``<local>/<its last component>`` (`redact_local_paths`), and the card says so.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import json
 import shutil
 import sys
 import tempfile
 from fnmatch import fnmatch
-from pathlib import Path
+from pathlib import Path, PurePath, PurePosixPath, PureWindowsPath
 
 from huggingface_hub import HfApi, ModelCard, ModelCardData
+from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from lerobot.__version__ import __version__ as lerobot_version
 from lerobot.configs.policies import PreTrainedConfig
 from torch import nn
 
+from .checkpoint import check_checkpoint
 from .paper_configs import meta_policy
 from .training_stages import get_stage
 
 # What a LeRobot policy push uploads (PreTrainedPolicy.push_model_to_hub and the processors' push_to_hub).
 PUBLISHED_PATTERNS = ("*.safetensors", "*.json", "*.yaml", "*.md")
 PAPER_URL = "https://github.com/SJTU-DENG-Lab/Mantis"
+TRAIN_CONFIG_NAME = "train_config.json"
+LOCAL_PATH = "<local>"  # what an absolute local path's folders become in a published train config
 
 CARD_TEMPLATE = """---
 {{ card_data }}
@@ -74,6 +83,9 @@ Meta queries: {{ config.num_latent_queries }} [LAT], {{ config.num_action_querie
 | --- | --- |
 {% for key, value in training.items() %}| {{ key }} | {{ value }} |
 {% endfor %}
+`train_config.json` holds the whole training configuration; its absolute local paths (dataset root, output folder,
+...) are published as `<local>/<last folder name>`.
+
 {% endif %}## Metrics
 
 {% if metrics %}| metric | value |
@@ -198,6 +210,30 @@ def _stage_context(config) -> dict:
     }
 
 
+def _is_local_path(text: str) -> bool:
+    return text.startswith("~") or PurePosixPath(text).is_absolute() or PureWindowsPath(text).is_absolute()
+
+
+def redact_local_paths(value):
+    """`value` (a train config, as JSON data or as the config dataclasses) with every absolute local path replaced by
+    `<local>/<its last component>`: what may be published of a machine's folders. Dataclasses are copied, not
+    rebuilt, so no `__post_init__` runs again."""
+    if isinstance(value, str | PurePath):
+        if _is_local_path(str(value)):
+            return type(value)(f"{LOCAL_PATH}/{PureWindowsPath(value).name}")
+        return value
+    if isinstance(value, dict):
+        return {key: redact_local_paths(item) for key, item in value.items()}
+    if isinstance(value, list | tuple):
+        return type(value)(redact_local_paths(item) for item in value)
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        redacted = copy.copy(value)
+        for field in dataclasses.fields(value):
+            object.__setattr__(redacted, field.name, redact_local_paths(getattr(value, field.name)))
+        return redacted
+    return value
+
+
 def training_summary(train: dict) -> dict:
     """The card's training table from a train config (``draccus.encode(TrainPipelineConfig)`` or the
     checkpoint's train_config.json)."""
@@ -304,22 +340,27 @@ def publish(
 ) -> str:
     """Publish a ``pretrained_model/`` folder with a fresh Mantis card, to ``repo_id`` or to ``local_dir``.
 
-    The card's parameter counts come from the policy built on the meta device, so no weights are read.
+    The card's parameter counts come from the policy built on the meta device, so no weights are read. A folder
+    that `MantisPolicy` would refuse to load (see checkpoint.py) is refused here too.
     """
     if (repo_id is None) == (local_dir is None):
         raise ValueError("Give exactly one of repo_id (hub) or local_dir (a local folder).")
     pretrained = Path(pretrained)
     config = PreTrainedConfig.from_pretrained(pretrained)
+    check_checkpoint(pretrained / SAFETENSORS_SINGLE_FILE, config)
     if repo_id is not None:
         config.repo_id = repo_id
-    train_path = pretrained / "train_config.json"
-    train = json.loads(train_path.read_text()) if train_path.exists() else None
+    train_path = pretrained / TRAIN_CONFIG_NAME
+    saved_train = json.loads(train_path.read_text()) if train_path.exists() else None
+    train = redact_local_paths(saved_train)
     dataset_repo_id = ((train or {}).get("dataset") or {}).get("repo_id")
     card = mantis_model_card(
         meta_policy(config), dataset_repo_id, config.license, config.tags, train, None, metrics
     )
     with tempfile.TemporaryDirectory() as tmp:
         staged = copy_published_files(pretrained, Path(tmp) / "staged")
+        if train != saved_train:  # rewritten only where a path was redacted
+            (staged / TRAIN_CONFIG_NAME).write_text(json.dumps(train, indent=4))
         card.save(staged / "README.md")
         if local_dir is not None:
             return str(copy_published_files(staged, local_dir))

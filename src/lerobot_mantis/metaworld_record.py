@@ -13,7 +13,7 @@ as under lerobot-eval: at success (the env terminates) or after `max_steps` (the
 start at `seed` (0), away from lerobot-eval's default start seed of 1000.
 
 The dataset is written to a hidden staging folder next to ``root`` and renamed to ``root`` once finalized, so an
-error or Ctrl-C leaves no half-written dataset behind.
+error, Ctrl-C or SIGTERM leaves no half-written dataset behind.
 """
 
 import argparse
@@ -27,7 +27,10 @@ from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 from tqdm import tqdm
 
+from lerobot_mantis.envs.fetch import use_headless_gl
 from lerobot_mantis.record import (
+    RecordingError,
+    add_frame,
     dataset_features,
     report_recording,
     staged_dataset,
@@ -55,6 +58,7 @@ def metaworld_env_config(task: str) -> MetaworldEnvConfig:
 
 def _expert_env(task: str):
     """LeRobot's Meta-World gym env, also keeping each raw 39-D observation for the scripted policy."""
+    use_headless_gl()
     from lerobot.envs.metaworld import TASK_DESCRIPTIONS, MetaworldEnv  # needs the `metaworld` extra
 
     if task not in TASK_DESCRIPTIONS:
@@ -75,13 +79,14 @@ def _record_episode(env, dataset: LeRobotDataset, seed: int, max_steps: int) -> 
     low, high = env.action_space.low, env.action_space.high
     for _ in range(max_steps):
         action = env.expert_policy.get_action(env.last_raw_observation).clip(low, high).astype("float32")
-        dataset.add_frame(
+        add_frame(
+            dataset,
             {
                 OBS_IMAGE: observation["pixels"],
                 OBS_STATE: observation["agent_pos"].astype("float32"),
                 ACTION: action,
                 "task": env.task_description,
-            }
+            },
         )
         observation, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
@@ -133,7 +138,7 @@ def record_metaworld_dataset(
     finally:
         env.close()
     if dataset.num_episodes == 0:
-        raise RuntimeError(
+        raise RecordingError(
             f"The {task} scripted policy solved none of the {episodes} episodes, so nothing was written. "
             "Pass keep_failures to record them anyway."
         )

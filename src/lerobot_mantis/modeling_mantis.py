@@ -6,7 +6,9 @@ Inference: only the backbone and the action head run; the DVF head, connector an
 """
 
 import logging
+import math
 from collections import deque
+from pathlib import Path
 
 import draccus
 import torch
@@ -19,15 +21,21 @@ from torchvision.transforms.v2 import functional as TF  # noqa: N812
 
 from .action_head import DiTActionHead
 from .backbone import BackboneOutput, MantisBackbone
+from .checkpoint import check_checkpoint
 from .conditioning import relative_spread
 from .configuration_mantis import MantisConfig
 from .dvf_head import DVFHead
-from .hub import mantis_model_card
+from .hub import mantis_model_card, redact_local_paths
 from .language_data import ConversationDataset
+from .processor_mantis import check_state_size
 from .temporal_ensemble import AdaptiveSchedule, TemporalEnsembler
 from .training_stages import apply_stage, get_stage, optimizer_param_groups
 
 ACTION_IS_PAD = f"{ACTION}_is_pad"
+# Float rounding in image augmentations may step just outside [0, 1]; 0-255 frames are far outside.
+IMAGE_RANGE_SLACK = 1e-3
+# No mean/std-normalised observation gets near this; a raw value like 1e30 overflows the action head into NaN.
+MAX_NORMALIZED_STATE = 1e6
 logger = logging.getLogger(__name__)
 
 
@@ -72,6 +80,11 @@ class MantisPolicy(PreTrainedPolicy):
     def __init__(self, config: MantisConfig, **kwargs):
         super().__init__(config)
         config.validate_features()
+        dataset_meta = kwargs.get("dataset_meta")
+        # Fine-tuning keeps the checkpoint's input features, so the dataset's state may differ from them.
+        if config.use_state and dataset_meta is not None and OBS_STATE in dataset_meta.features:
+            size = dataset_meta.features[OBS_STATE]["shape"][0]
+            check_state_size(size, config.state_dim, f"dataset {dataset_meta.repo_id}")
         self.backbone = MantisBackbone(config)
         width = self.backbone.hidden_size
         self.dvf_head = (
@@ -109,8 +122,9 @@ class MantisPolicy(PreTrainedPolicy):
             repeated_diffusion_steps=config.repeated_diffusion_steps,
             condition_dropout=config.condition_dropout,
             state_dim=config.state_dim,
-            num_visual_tokens=self.backbone.num_primary_tokens if config.action_visual_skip else 0,
+            num_visual_tokens=self._num_skip_visual_tokens(),
             num_instruction_tokens=config.action_instruction_tokens,
+            instruction_modulation=config.action_instruction_modulation,
             prediction_type=config.action_prediction_type,
             clip_sample=config.action_clip_sample,
         )
@@ -118,6 +132,17 @@ class MantisPolicy(PreTrainedPolicy):
         self._row_freeze = apply_stage(self, self.stage, language=config.language_weight > 0)
         self._language_data: ConversationDataset | None = None  # opened by the first step that needs it
         self.reset()
+
+    def _uses_wrist_skip(self) -> bool:
+        return self.config.action_wrist_skip and self.config.camera_keys[1] is not None
+
+    def _num_skip_visual_tokens(self) -> int:
+        """Prefix tokens of the action head's visual skip path: the primary image's, plus the wrist image's
+        (`action_wrist_skip`, when there is a wrist camera)."""
+        if not self.config.action_visual_skip:
+            return 0
+        wrist = self.backbone.num_wrist_tokens if self._uses_wrist_skip() else 0
+        return self.backbone.num_primary_tokens + wrist
 
     def get_optim_params(self) -> list[dict]:
         """The stage's trainable parameters as AdamW param groups; the token embedding has its own group, in which
@@ -185,9 +210,39 @@ class MantisPolicy(PreTrainedPolicy):
                 "Mantis is language-conditioned but batch['task'] is missing or empty. Datasets need a task string "
                 "per frame; envs must expose a non-empty `task_description`."
             )
+        cameras = {primary, wrist}
         for key, value in batch.items():
-            if isinstance(value, Tensor) and value.is_floating_point() and torch.isnan(value).any():
-                raise ValueError(f"batch['{key}'] contains NaN; check the dataset/env output and its stats.")
+            if not isinstance(value, Tensor) or value.numel() == 0:
+                continue
+            if key in cameras and not value.is_floating_point():
+                raise ValueError(
+                    f"Camera '{key}' is {value.dtype} but the policy expects float images in [0, 1]: convert frames "
+                    "with x / 255, as LeRobot's dataset and env preprocessing do."
+                )
+            if not value.is_floating_point():
+                continue
+            # One device sync per tensor; NaN propagates into the min and max.
+            low, high = torch.stack(torch.aminmax(value)).tolist()
+            if not (math.isfinite(low) and math.isfinite(high)):
+                expected = "values in [0, 1]" if key in cameras else "finite, normalised values"
+                raise ValueError(
+                    f"batch['{key}'] contains NaN or inf values but the policy expects {expected}: check the "
+                    "dataset/env output and its stats."
+                )
+            if key in cameras and (low < -IMAGE_RANGE_SLACK or high > 1 + IMAGE_RANGE_SLACK):
+                raise ValueError(
+                    f"Camera '{key}' has values in [{low:.4g}, {high:.4g}] but the policy expects images in [0, 1]: "
+                    "convert 0-255 frames with x / 255, as LeRobot's dataset and env preprocessing do."
+                )
+            if key == OBS_STATE and self.config.use_state and max(-low, high) > MAX_NORMALIZED_STATE:
+                raise ValueError(
+                    f"batch['{OBS_STATE}'] reaches {max(-low, high):.3g} but the policy expects a mean/std-normalised "
+                    f"state (|value| <= {MAX_NORMALIZED_STATE:g}): check the dataset/env state, and feed it through "
+                    "the policy's preprocessor (its normalizer step)."
+                )
+        if self.config.use_state:
+            state = batch.get(OBS_STATE)
+            check_state_size(None if state is None else state.shape[-1], self.config.state_dim, "batch")
         if training:
             if ACTION not in batch or batch[ACTION] is None:
                 raise KeyError(f"Training needs batch['{ACTION}'].")
@@ -236,9 +291,14 @@ class MantisPolicy(PreTrainedPolicy):
         if encoded.instruction_states is not None:
             instruction = (encoded.instruction_states.float(), encoded.instruction_valid)
         state = batch[OBS_STATE] if self.config.use_state else None
+        visual = None
+        if self.config.action_visual_skip:
+            visual = encoded.visual_tokens
+            if self._uses_wrist_skip():
+                visual = torch.cat([visual, encoded.wrist_tokens], dim=1)
         return {
             "state": state[:, 0] if state is not None and state.ndim == 3 else state,
-            "visual": encoded.visual_tokens.float() if self.config.action_visual_skip else None,
+            "visual": visual.float() if visual is not None else None,
             "instruction": instruction,
         }
 
@@ -376,17 +436,17 @@ class MantisPolicy(PreTrainedPolicy):
         only the envs that are due are run through the model (a sub-batch), so each env's count is its own.
         """
         self.eval()
+        # Every step, also one that only pops a queued action, refuses an observation the model could not use.
+        self._validate_batch(batch, training=False)
         mode = self.config.inference_mode
         if mode == "chunk":
             queried = not self._action_queue
             if queried:
-                chunk = self.predict_action_chunk(batch, generator=generator)[:, : self.config.n_action_steps]
+                chunk = self._query(batch, generator)[0][:, : self.config.n_action_steps]
                 self._action_queue.extend(chunk.transpose(0, 1))
             action = self._action_queue.popleft().float()
             self._count_queries(torch.full((action.shape[0],), queried))
             return action
-        # Both ensembling modes read the observation at every step, chunking only when it queries.
-        self._validate_batch(batch, training=False)
         if mode == "adaptive":
             # Resized once here: the motion test and the backbone both take it (`_resize` of a resized frame is a
             # no-op).
@@ -470,6 +530,16 @@ class MantisPolicy(PreTrainedPolicy):
         return (frames * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu()
 
     # ----------------------------------------------------------------------------------------------- hub
+
+    @classmethod
+    def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
+        """LeRobot's weight loading, after checking the checkpoint folder (see checkpoint.py)."""
+        check_checkpoint(Path(model_file), model.config)
+        return super()._load_as_safetensor(model, model_file, map_location, strict)
+
+    def push_model_to_hub(self, cfg, *args, **kwargs):
+        """LeRobot's end-of-training push, with the train config's absolute local paths redacted."""
+        return super().push_model_to_hub(redact_local_paths(cfg), *args, **kwargs)
 
     def generate_model_card(
         self,

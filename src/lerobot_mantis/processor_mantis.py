@@ -4,9 +4,11 @@ The standard LeRobot steps, in the standard order and with their registry names,
 `lerobot-train --policy.path` can pass their overrides: rename → batch → device → normalize, and
 unnormalize → cpu. Images stay identity-normalised in [0, 1] (the Qwen processor runs with rescaling off inside the
 model); actions are min-max scaled to [-1, 1] as in the official code. Prompt packing happens inside the model, so no
-tokenizer step (and no tokenizer download) is part of the saved pipeline. With ``binarize_gripper`` the
-postprocessor maps the gripper dimension to two commands after un-normalising, as the official LIBERO wrapper does;
-it runs after temporal ensembling, so the executed gripper command is always one of the two.
+tokenizer step (and no tokenizer download) is part of the saved pipeline. A policy that reads the state
+(``use_state``) gets a ``mantis_state_check`` step before the normalizer, which names a missing or wrongly sized
+state instead of a broadcasting error in the normalizer. With ``binarize_gripper`` the postprocessor maps the gripper
+dimension to two commands after un-normalising, as the official LIBERO wrapper does; it runs after temporal
+ensembling, so the executed gripper command is always one of the two.
 """
 
 from dataclasses import dataclass
@@ -14,6 +16,7 @@ from typing import Any
 
 import torch
 from lerobot.processor import (
+    ObservationProcessorStep,
     PolicyAction,
     PolicyActionProcessorStep,
     PolicyProcessorPipeline,
@@ -21,6 +24,7 @@ from lerobot.processor import (
     make_default_policy_processor_steps,
     make_policy_processor_pipelines,
 )
+from lerobot.utils.constants import OBS_STATE
 
 from .configuration_mantis import MantisConfig
 
@@ -48,10 +52,52 @@ def make_mantis_pre_post_processors(
         if config.binarize_gripper
         else []
     )
+    state_check = [StateCheckStep(state_dim=config.state_dim)] if config.state_dim is not None else []
     return make_policy_processor_pipelines(
-        input_steps=[steps.rename_observations, steps.add_batch_dim, steps.to_device, steps.normalize],
+        input_steps=[
+            steps.rename_observations,
+            steps.add_batch_dim,
+            steps.to_device,
+            *state_check,
+            steps.normalize,
+        ],
         output_steps=[steps.unnormalize, *gripper, steps.to_cpu],
     )
+
+
+def check_state_size(size: int | None, expected: int, source: str) -> None:
+    """Refuse a state that `source` (the batch, the observation, a dataset) lacks or has with another size than the
+    `expected` one the policy reads."""
+    if size is None:
+        raise ValueError(
+            f"The policy reads a {expected}-d '{OBS_STATE}' (--policy.use_state=true) but the {source} has none: "
+            "use a dataset/env that provides it, or train a policy with --policy.use_state=false."
+        )
+    if size != expected:
+        raise ValueError(
+            f"The {source} has a {size}-d '{OBS_STATE}' but the policy reads {expected} values (the state of the "
+            "data it was trained on): use a dataset/env with the same state (same robot and task), or train a new "
+            "policy (--policy.type=mantis) on this one."
+        )
+
+
+@ProcessorStepRegistry.register(name="mantis_state_check")
+@dataclass
+class StateCheckStep(ObservationProcessorStep):
+    """Check the observation's state against the size the policy reads, before the normalizer broadcasts it."""
+
+    state_dim: int
+
+    def observation(self, observation: dict) -> dict:
+        state = observation.get(OBS_STATE)
+        check_state_size(None if state is None else state.shape[-1], self.state_dim, "observation")
+        return observation
+
+    def get_config(self) -> dict[str, Any]:
+        return {"state_dim": self.state_dim}
+
+    def transform_features(self, features):
+        return features
 
 
 @ProcessorStepRegistry.register(name="mantis_gripper_binarizer")

@@ -8,10 +8,11 @@ instruction as the per-frame ``task``. The multi-object tasks record their ``id`
 ``paraphrase`` and ``reasoning`` sets are out-of-distribution evaluation sets and are refused.
 
 Interrupt safety: the dataset is written into a hidden staging folder next to ``root`` and renamed to
-``root`` only once finalized, so ``root`` never holds a half-written dataset. On Ctrl-C (KeyboardInterrupt)
-the unfinished episode is dropped, the finished ones are finalized and moved to ``root`` (nothing is
-left if none had finished), and the interrupt is re-raised. Ctrl-C during ``save_episode`` is held until
-the episode is written. Any other exception discards the staging folder and leaves nothing.
+``root`` only once finalized, so ``root`` never holds a half-written dataset. On Ctrl-C (KeyboardInterrupt) or
+SIGTERM (`Terminated`, what ``timeout`` and job schedulers send) the unfinished episode is dropped, the finished
+ones are finalized and moved to ``root`` (nothing is left if none had finished), and the interrupt is re-raised
+(exit code 130, or 143 for SIGTERM). Either signal during ``add_frame``, ``save_episode`` or the final clean-up is
+held until that is done. Any other exception discards the staging folder and leaves nothing.
 """
 
 import argparse
@@ -43,6 +44,14 @@ from lerobot_mantis.experts import make_expert
 IMAGE_WRITER_THREADS = 2  # PNG encoding off the simulation thread
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM during a recording: it stops the recording the way Ctrl-C does."""
+
+
+class RecordingError(RuntimeError):
+    """A recording that cannot be written or kept no episode; the CLIs report it in one line with exit code 2."""
+
+
 def dataset_features(env_cfg: FetchEnv) -> dict:
     """LeRobotDataset features matching what `env_cfg` feeds a policy (same keys, HWC images, float32)."""
     features = {}
@@ -55,20 +64,55 @@ def dataset_features(env_cfg: FetchEnv) -> dict:
     return features
 
 
+def _in_main_thread() -> bool:
+    """Whether signal handlers can be installed here (only the main thread can)."""
+    return threading.current_thread() is threading.main_thread()
+
+
+def _raise_terminated(signum, frame):
+    raise Terminated
+
+
 @contextlib.contextmanager
-def _interrupts_deferred():
-    """Hold a Ctrl-C that arrives inside the block and raise it when the block is done."""
-    if threading.current_thread() is not threading.main_thread():
-        yield  # signal handlers can only be installed from the main thread
+def _sigterm_interrupts():
+    """Turn SIGTERM inside the block into `Terminated`, so that it stops a recording as Ctrl-C does."""
+    if not _in_main_thread():
+        yield
         return
-    received = []
-    previous = signal.signal(signal.SIGINT, lambda *_: received.append(True))
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def _interrupts_deferred():
+    """Hold a Ctrl-C or SIGTERM that arrives inside the block and raise it when the block is done."""
+    if not _in_main_thread():
+        yield
+        return
+    received = []
+    previous = {
+        signum: signal.signal(signum, lambda signum, _: received.append(signum))
+        for signum in (signal.SIGINT, signal.SIGTERM)
+    }
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    if signal.SIGTERM in received:
+        raise Terminated
     if received:
         raise KeyboardInterrupt
+
+
+def add_frame(dataset: LeRobotDataset, frame: dict) -> None:
+    """`dataset.add_frame`, holding Ctrl-C and SIGTERM until it returns: an interrupt inside its image queue's `put`
+    can swallow a later wakeup of the image-writer threads, and finalizing would then wait for them forever."""
+    with _interrupts_deferred():
+        dataset.add_frame(frame)
 
 
 @contextlib.contextmanager
@@ -88,34 +132,45 @@ def staged_dataset(root: Path, repo_id: str, fps: int, features: dict):
     """Yield a new LeRobotDataset that is written next to `root` and moved there once finalized.
 
     `root` receives the dataset only when the block ends normally with at least one saved episode; an
-    exception in the block leaves nothing. Finalizing (which also stops the image-writer threads) holds Ctrl-C.
+    exception in the block leaves nothing. SIGTERM raises `Terminated` in the block. Finalizing (which also stops the
+    image-writer threads), the move to `root` and removing the staging folder hold Ctrl-C and SIGTERM.
     """
     if root.exists():
         raise FileExistsError(
             f"{root} already exists. LeRobotDataset.create needs a new folder: pass another --root, "
             "or delete the old dataset first."
         )
-    root.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
-    try:
-        dataset = LeRobotDataset.create(
-            repo_id,
-            fps=fps,
-            features=features,
-            root=staging / "dataset",
-            use_videos=False,
-            image_writer_threads=IMAGE_WRITER_THREADS,
-        )
+    with _sigterm_interrupts():
         try:
-            with _datasets_progress_bars_disabled():
-                yield dataset
+            root.parent.mkdir(parents=True, exist_ok=True)
+            staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
+        except OSError as error:
+            raise RecordingError(
+                f"Cannot write the dataset to {root} ({error.strerror or error}): pass a --root in a folder you "
+                "can write to."
+            ) from error
+        try:
+            dataset = LeRobotDataset.create(
+                repo_id,
+                fps=fps,
+                features=features,
+                root=staging / "dataset",
+                use_videos=False,
+                image_writer_threads=IMAGE_WRITER_THREADS,
+            )
+            completed = False
+            try:
+                with _datasets_progress_bars_disabled():
+                    yield dataset
+                completed = True
+            finally:
+                with _interrupts_deferred():
+                    dataset.finalize()
+                    if completed and dataset.num_episodes > 0:
+                        (staging / "dataset").rename(root)
         finally:
             with _interrupts_deferred():
-                dataset.finalize()
-        if dataset.num_episodes > 0:
-            (staging / "dataset").rename(root)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
+                shutil.rmtree(staging, ignore_errors=True)
 
 
 def _record_episode(env: FetchPixelObservation, expert, dataset: LeRobotDataset, seed: int) -> bool:
@@ -127,15 +182,15 @@ def _record_episode(env: FetchPixelObservation, expert, dataset: LeRobotDataset,
         action = expert(env.last_raw_observation)
         frame = {f"{OBS_IMAGES}.{camera}": image for camera, image in observation["pixels"].items()}
         frame.update({OBS_STATE: observation["agent_pos"], ACTION: action, "task": env.task_description})
-        dataset.add_frame(frame)
+        add_frame(dataset, frame)
         observation, _, terminated, truncated, info = env.step(action)
     return bool(info["is_success"])
 
 
 def _record_episodes(
     dataset: LeRobotDataset, env_cfg: FetchEnv, seeds: range, keep_failures: bool, progress: bool
-) -> tuple[int, int, bool]:
-    """Record one expert episode per seed into `dataset`; return (episodes run, successes, interrupted)."""
+) -> tuple[int, int, KeyboardInterrupt | None]:
+    """Record one expert episode per seed into `dataset`; return (episodes run, successes, the interrupt if any)."""
     env = make_fetch_env(env_cfg.task, **env_cfg.gym_kwargs)
     expert = make_expert(env_cfg.task)
     episodes_run = successes = 0
@@ -149,12 +204,12 @@ def _record_episodes(
                     dataset.clear_episode_buffer()
                 episodes_run += 1
                 successes += success
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as interrupt:
         dataset.clear_episode_buffer()
-        return episodes_run, successes, True
+        return episodes_run, successes, interrupt
     finally:
         env.close()
-    return episodes_run, successes, False
+    return episodes_run, successes, None
 
 
 def record_dataset(
@@ -199,16 +254,16 @@ def record_dataset(
             dataset, env_cfg, range(seed, seed + episodes), keep_failures, progress
         )
 
-    if interrupted:
+    if interrupted is not None:
         kept = (
             f"kept its {dataset.num_episodes} finished episodes in {root}"
             if root.exists()
             else "kept nothing"
         )
         print(f"Recording interrupted after {episodes_run} episodes: {kept}.", file=sys.stderr)
-        raise KeyboardInterrupt
+        raise interrupted
     if dataset.num_episodes == 0:
-        raise RuntimeError(
+        raise RecordingError(
             f"The {task} expert solved none of the {episodes} episodes, so nothing was written. "
             "Pass --keep-failures to record them anyway."
         )
@@ -228,9 +283,11 @@ def report_recording(program: str, record) -> int:
     """Run `record()` for a CLI: print its summary, or a clear error; return the process exit code."""
     try:
         summary = record()
+    except Terminated:
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         return 130
-    except (ValueError, FileExistsError) as error:
+    except (ValueError, FileExistsError, RecordingError) as error:
         print(f"{program}: error: {error}", file=sys.stderr)
         return 2
     print(

@@ -15,10 +15,12 @@ Row-level freezing: the token embedding (tied to ``lm_head`` in Qwen2.5-VL) is o
 stage. A gradient hook zeroes the gradient of the frozen rows, and the matrix sits in its own AdamW param group
 with ``weight_decay=0``, so frozen rows are bit-identical after any number of steps (the official code masks only
 the gradient, and AdamW's decoupled decay still shrinks them). The trainable rows of that group get exactly AdamW's
-decoupled decay ``p *= 1 - lr·wd`` from an optimizer step pre-hook, before the Adam update as AdamW does it. The
-matrix stays one full-vocabulary parameter (tied to ``lm_head``), so checkpoints keep the official layout. This relies on
-`get_optim_params`, i.e. lerobot-train's policy presets (the default); with `--use_policy_training_preset=false`
-LeRobot optimises `policy.parameters()` in one group and its weight decay reaches the frozen rows again.
+decoupled decay ``p *= 1 - lr·wd`` from a step pre-hook of the optimizer that `MantisAdamWConfig` builds (the policy
+preset), before the Adam update as AdamW does it; no other optimizer gets the hook. The matrix stays one
+full-vocabulary parameter (tied to ``lm_head``), so checkpoints keep the official layout. This relies on
+`get_optim_params` and the preset optimizer, i.e. lerobot-train's policy presets (the default); with
+`--use_policy_training_preset=false` LeRobot optimises `policy.parameters()` in one group and its weight decay
+reaches the frozen rows again.
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import torch
+from lerobot.optim.optimizers import AdamWConfig, OptimizerConfig, OptimizerParams
 from torch import Tensor, nn
-from torch.optim.optimizer import register_optimizer_step_pre_hook
 
 if TYPE_CHECKING:
     from .backbone import MantisBackbone
@@ -139,7 +141,15 @@ def _decay_trainable_rows(optimizer: torch.optim.Optimizer, args, kwargs) -> Non
                     param[start:stop].mul_(factor)
 
 
-register_optimizer_step_pre_hook(_decay_trainable_rows)
+@OptimizerConfig.register_subclass("mantis_adamw")
+@dataclass
+class MantisAdamWConfig(AdamWConfig):
+    """AdamW whose row-masked param groups get their decoupled decay on the trainable rows only (the Mantis preset)."""
+
+    def build(self, params: OptimizerParams) -> torch.optim.Optimizer:
+        optimizer = super().build(params)
+        optimizer.register_step_pre_hook(_decay_trainable_rows)
+        return optimizer
 
 
 def trains_text_rows(stage: Stage, language: bool) -> bool:

@@ -11,12 +11,8 @@ the scene they lay out, and their ``agent_pos`` is the Fetch ``observation`` vec
 destination in a fixed order): the desired goal would give away the instructed destination.
 """
 
-import os
-
-# Headless rendering (Mesa's software EGL works without a GPU); must be set before mujoco is imported.
-os.environ.setdefault("MUJOCO_GL", "egl")
-
 import functools
+import os
 from dataclasses import dataclass
 
 import gymnasium as gym
@@ -60,6 +56,15 @@ FRONT_CAMERA_CONFIG = {
 # the fingers. Fetch never rotates its gripper, so following the grip point is a rigid wrist mount.
 WRIST_CAMERA_CONFIG = {"distance": 0.2, "azimuth": 0.0, "elevation": -40.0}
 WRIST_LOOKAT_OFFSET = np.array([0.05, 0.0, -0.05])  # from the grip point, below and ahead of the fingertips
+
+
+def use_headless_gl() -> None:
+    """Default MuJoCo to headless rendering (Mesa's software EGL works without a GPU) unless MUJOCO_GL is set.
+
+    Called by the env factories before they import mujoco (which reads MUJOCO_GL once), rather than at import, so
+    that loading the plugin leaves other MuJoCo users' renderer alone.
+    """
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def check_task(task: str) -> None:
@@ -168,6 +173,7 @@ def make_fetch_env(
     instruction_set: str = "id",
 ) -> FetchPixelObservation:
     """Build one pixel Fetch env (module-level so that AsyncVectorEnv can pickle it to its workers)."""
+    use_headless_gl()
     import gymnasium_robotics  # noqa: F401  (registers the Fetch ids in this process)
 
     check_task(task)

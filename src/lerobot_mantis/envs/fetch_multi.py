@@ -60,6 +60,24 @@ class Instruction:
     destination: str
 
 
+# agent_pos layout (see _get_obs): gripper (10 values), 15 per block, then 3 per destination.
+STATE_GRIPPER_SIZE, STATE_BLOCK_SIZE = 10, 15
+
+
+def block_positions(agent_pos: np.ndarray) -> np.ndarray:
+    """(..., n_blocks, 3) block positions read from a multi-object task's (..., state) agent_pos."""
+    n_blocks = len(OBJECT_COLOURS)
+    blocks = agent_pos[..., STATE_GRIPPER_SIZE : STATE_GRIPPER_SIZE + n_blocks * STATE_BLOCK_SIZE]
+    return blocks.reshape(*agent_pos.shape[:-1], n_blocks, STATE_BLOCK_SIZE)[..., :3]
+
+
+def destination_positions(agent_pos: np.ndarray) -> np.ndarray:
+    """(..., n_destinations, 3) destination positions read from a multi-object task's agent_pos."""
+    start = STATE_GRIPPER_SIZE + len(OBJECT_COLOURS) * STATE_BLOCK_SIZE
+    destinations = agent_pos[..., start:]
+    return destinations.reshape(*agent_pos.shape[:-1], destinations.shape[-1] // 3, 3)
+
+
 def camera_axes(camera: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eye position, forward and image-right unit vectors of MuJoCo free camera `camera` (as mjv_updateCamera)."""
     azimuth, elevation = np.deg2rad(camera["azimuth"]), np.deg2rad(camera["elevation"])
