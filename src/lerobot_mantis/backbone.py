@@ -486,11 +486,13 @@ class MantisBackbone(nn.Module):
             input_ids, torch.tensor(self.gap_ids + self.latent_ids, device=input_ids.device)
         )
         action_mask = torch.isin(input_ids, torch.tensor(self.action_ids, device=input_ids.device))
-        # "embedding": the instruction tokens' own input embeddings, RMS-normalised to the scale of the last layer's.
-        source = (
-            hidden if self.config.action_instruction_source == "last_layer" else F.rms_norm(embeds, (width,))
+        from_embeddings = self.config.action_instruction_source == "embedding"
+        instruction_states, instruction_valid = self._instruction_states(
+            embeds if from_embeddings else hidden, text
         )
-        instruction_states, instruction_valid = self._instruction_states(source, text)
+        if from_embeddings and instruction_states is not None:
+            # The tokens' own input embeddings, RMS-normalised to the scale of the last layer's (padding stays 0).
+            instruction_states = F.rms_norm(instruction_states, (width,))
         return BackboneOutput(
             visual_tokens=torch.stack(image_embeds[::images_per_sample]),
             foresight_states=hidden[foresight_mask].view(batch, -1, width),

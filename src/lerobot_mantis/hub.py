@@ -28,6 +28,7 @@ from huggingface_hub import HfApi, ModelCard, ModelCardData
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from lerobot.__version__ import __version__ as lerobot_version
 from lerobot.configs.policies import PreTrainedConfig
+from lerobot.configs.train import TRAIN_CONFIG_NAME
 from torch import nn
 
 from .checkpoint import check_checkpoint
@@ -37,7 +38,6 @@ from .training_stages import get_stage
 # What a LeRobot policy push uploads (PreTrainedPolicy.push_model_to_hub and the processors' push_to_hub).
 PUBLISHED_PATTERNS = ("*.safetensors", "*.json", "*.yaml", "*.md")
 PAPER_URL = "https://github.com/SJTU-DENG-Lab/Mantis"
-TRAIN_CONFIG_NAME = "train_config.json"
 LOCAL_PATH = "<local>"  # what an absolute local path's folders become in a published train config
 
 CARD_TEMPLATE = """---

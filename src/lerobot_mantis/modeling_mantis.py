@@ -211,18 +211,27 @@ class MantisPolicy(PreTrainedPolicy):
                 "per frame; envs must expose a non-empty `task_description`."
             )
         cameras = {primary, wrist}
-        for key, value in batch.items():
-            if not isinstance(value, Tensor) or value.numel() == 0:
-                continue
-            if key in cameras and not value.is_floating_point():
+        for key in cameras & batch.keys():
+            if isinstance(batch[key], Tensor) and not batch[key].is_floating_point():
                 raise ValueError(
-                    f"Camera '{key}' is {value.dtype} but the policy expects float images in [0, 1]: convert frames "
-                    "with x / 255, as LeRobot's dataset and env preprocessing do."
+                    f"Camera '{key}' is {batch[key].dtype} but the policy expects float images in [0, 1]: convert "
+                    "frames with x / 255, as LeRobot's dataset and env preprocessing do."
                 )
-            if not value.is_floating_point():
-                continue
-            # One device sync per tensor; NaN propagates into the min and max.
-            low, high = torch.stack(torch.aminmax(value)).tolist()
+        floats = {
+            key: value
+            for key, value in batch.items()
+            if isinstance(value, Tensor) and value.numel() and value.is_floating_point()
+        }
+        # One device sync for all tensors; NaN propagates into the min and max.
+        device = next(iter(floats.values())).device if floats else None
+        ranges = (
+            torch.stack(
+                [torch.stack(torch.aminmax(v.detach())).float().to(device) for v in floats.values()]
+            ).tolist()
+            if floats
+            else []
+        )
+        for key, (low, high) in zip(floats, ranges, strict=True):
             if not (math.isfinite(low) and math.isfinite(high)):
                 expected = "values in [0, 1]" if key in cameras else "finite, normalised values"
                 raise ValueError(
