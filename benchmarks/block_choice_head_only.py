@@ -53,8 +53,9 @@ def follow_rate(head: DiTActionHead, condition: torch.Tensor, batch: dict) -> fl
     return float((chosen == batch["named"]).float().mean())
 
 
-def train(modulation: bool, steps: int, batch_size: int) -> list[tuple[int, float]]:
-    """Train one head from the same seed; (step, follow rate) every 250 steps."""
+def train(modulation: bool, object_tokens: bool, steps: int, batch_size: int) -> list[tuple[int, float]]:
+    """Train one head from the same seed; (step, follow rate) every 250 steps. `object_tokens` gives the gripper,
+    every block and the padding a state token each."""
     torch.manual_seed(0)
     vocabulary = F.rms_norm(torch.randn(VOCAB, WIDTH), (WIDTH,))
     head = DiTActionHead(
@@ -65,6 +66,7 @@ def train(modulation: bool, steps: int, batch_size: int) -> list[tuple[int, floa
         num_layers=3,
         num_heads=4,
         state_dim=STATE_DIM,
+        state_token_sizes=(3, *[3] * BLOCKS, STATE_DIM - 3 - 3 * BLOCKS) if object_tokens else None,
         num_instruction_tokens=TOKENS,
         instruction_modulation=modulation,
         prediction_type="sample",
@@ -75,7 +77,7 @@ def train(modulation: bool, steps: int, batch_size: int) -> list[tuple[int, floa
     generator = torch.Generator().manual_seed(1)
     held_out = make_batch(vocabulary, 256, torch.Generator().manual_seed(99))
     rates = []
-    for step in tqdm(range(1, steps + 1), desc=f"modulation={modulation}"):
+    for step in tqdm(range(1, steps + 1), desc=f"modulation={modulation} object_tokens={object_tokens}"):
         batch = make_batch(vocabulary, batch_size, generator)
         loss = head.loss(
             condition.expand(batch_size, -1, -1),
@@ -99,11 +101,13 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=8)
     args = parser.parse_args()
-    for modulation in (False, True):
-        for step, rate in train(modulation, args.steps, args.batch_size):
-            print(
-                f"instruction_modulation={modulation!s:5}  step {step:5d}  heads for the named block: {rate:.0%}"
-            )
+    for object_tokens in (False, True):
+        for modulation in (False, True):
+            for step, rate in train(modulation, object_tokens, args.steps, args.batch_size):
+                print(
+                    f"object tokens={object_tokens!s:5}  instruction_modulation={modulation!s:5}  step {step:5d}  "
+                    f"heads for the named block: {rate:.0%}"
+                )
 
 
 if __name__ == "__main__":

@@ -1,5 +1,6 @@
 """Tests for the DiT action head: shapes, determinism, masking, dropout, schedules, fp32, learning."""
 
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -54,6 +55,26 @@ def test_shapes_and_state_token():
     assert head.pos_embed.shape == (N_COND + 1 + CHUNK, HIDDEN)
     other_state = head.sample(condition, state=torch.randn(3, 5), generator=gen())
     assert not torch.allclose(sampled, other_state)
+
+
+def test_state_token_groups_are_one_token_each_built_from_their_own_dims():
+    head = randomize_output_layer(tiny_head(state_dim=7, state_token_sizes=(2, 3, 2)))
+    assert head.pos_embed.shape == (N_COND + 3 + CHUNK, HIDDEN)
+    assert head.state_embedder is None and [e.in_features for e in head.state_group_embedders] == [2, 3, 2]
+    condition, _ = batch(2)
+    state = torch.randn(2, 7, generator=gen(5))
+    prefix = []
+    head.blocks[0].register_forward_pre_hook(lambda _, args: prefix.append(args[0][:, N_COND : N_COND + 3].clone()))
+    sampled = head.sample(condition, state=state, generator=gen(), num_inference_steps=1)
+    moved = state.clone()
+    moved[:, 2:5] += 1.0  # only the second group
+    assert not torch.allclose(sampled, head.sample(condition, state=moved, generator=gen(), num_inference_steps=1))
+    unchanged, changed = prefix[0], prefix[1]
+    assert torch.equal(unchanged[:, [0, 2]], changed[:, [0, 2]])
+    assert not torch.allclose(unchanged[:, 1], changed[:, 1])
+    for sizes, state_dim in (((2, 3), 7), ((7,), None)):
+        with pytest.raises(ValueError, match="state_token_sizes"):
+            tiny_head(state_dim=state_dim, state_token_sizes=sizes)
 
 
 def test_state_dict_holds_only_the_network():

@@ -294,6 +294,18 @@ def test_state_normalization_eps_bounds_a_state_dimension_that_never_moved_in_th
     assert preprocessor(observation)[OBS_STATE][:, -1].abs().max() > 1e5  # LeRobot's default eps
 
 
+def test_state_token_sizes_split_the_state_and_must_add_up_to_it():
+    torch.manual_seed(0)
+    policy = MantisPolicy(tiny_config(use_state=True, state_token_sizes=[10, 18]))
+    assert [e.in_features for e in policy.action_head.state_group_embedders] == [10, 18]
+    loss, _ = policy.forward(train_batch(policy.config))
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="adds up to 27.*add up to 28"):
+        tiny_config(use_state=True, state_token_sizes=[10, 17]).validate_features()
+    with pytest.raises(ValueError, match="needs --policy.use_state=true"):
+        MantisConfig(state_token_sizes=[28])
+
+
 def test_instruction_path_reads_the_instruction_tokens_states():
     torch.manual_seed(0)
     policy = MantisPolicy(tiny_config(action_instruction_tokens=4))

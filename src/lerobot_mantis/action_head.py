@@ -101,6 +101,7 @@ class DiTActionHead(nn.Module):
         repeated_diffusion_steps: int = 8,
         condition_dropout: float = 0.1,
         state_dim: int | None = None,
+        state_token_sizes: tuple[int, ...] | None = None,
         num_visual_tokens: int = 0,
         num_instruction_tokens: int = 0,
         instruction_modulation: bool = False,
@@ -114,6 +115,10 @@ class DiTActionHead(nn.Module):
             raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
         if instruction_modulation and not num_instruction_tokens:
             raise ValueError("instruction_modulation needs num_instruction_tokens > 0")
+        if state_token_sizes is not None and (state_dim is None or sum(state_token_sizes) != state_dim):
+            raise ValueError(
+                f"state_token_sizes {tuple(state_token_sizes)} must add up to the state's size {state_dim}"
+            )
         if repeated_diffusion_steps < 1:
             raise ValueError(f"repeated_diffusion_steps must be >= 1, got {repeated_diffusion_steps}")
         self.condition_dim = condition_dim
@@ -133,7 +138,15 @@ class DiTActionHead(nn.Module):
         self.timestep_proj = Timesteps(_TIMESTEP_FREQ_DIM, flip_sin_to_cos=True, downscale_freq_shift=0)
         self.timestep_embedder = TimestepEmbedding(_TIMESTEP_FREQ_DIM, hidden_size, act_fn="silu")
         self.condition_embedder = nn.Linear(condition_dim, hidden_size)
-        self.state_embedder = nn.Linear(state_dim, hidden_size) if state_dim is not None else None
+        # The state as one token, or split into consecutive groups (e.g. gripper, one group per object), each its
+        # own token: then the instruction can select an object's group by attention instead of a product of features.
+        self.state_token_sizes = tuple(state_token_sizes or ((state_dim,) if state_dim is not None else ()))
+        self.state_embedder = (
+            nn.Linear(state_dim, hidden_size) if state_dim is not None and not state_token_sizes else None
+        )
+        self.state_group_embedders = (
+            nn.ModuleList(nn.Linear(size, hidden_size) for size in state_token_sizes) if state_token_sizes else None
+        )
         # The visual skip path: the current frame's visual tokens (the backbone's input, of the LLM's width) as
         # extra prefix tokens, each with its own position embedding, so the head can read where things are.
         self.visual_embedder = nn.Linear(condition_dim, hidden_size) if num_visual_tokens else None
@@ -150,7 +163,7 @@ class DiTActionHead(nn.Module):
         self.null_condition = nn.Parameter(torch.empty(1, condition_dim))
         self.num_prefix_tokens = (
             num_condition_tokens
-            + (1 if state_dim is not None else 0)
+            + len(self.state_token_sizes)
             + num_visual_tokens
             + num_instruction_tokens
         )
@@ -197,6 +210,7 @@ class DiTActionHead(nn.Module):
         ]
         optional = (
             self.state_embedder,
+            *(self.state_group_embedders or ()),
             self.visual_embedder,
             self.instruction_embedder,
             self.modulation_embedder,
@@ -243,7 +257,7 @@ class DiTActionHead(nn.Module):
             raise ValueError(
                 f"actions must be (B, {self.chunk_size}, {self.action_dim}), got {tuple(noisy_actions.shape)}"
             )
-        if (state is None) != (self.state_embedder is None):
+        if (state is None) != (self.state_dim is None):
             raise ValueError("state must be given exactly when the head was built with state_dim")
         if (visual is None) != (self.visual_embedder is None) or (
             visual is not None and visual.shape[1:] != (self.num_visual_tokens, self.condition_dim)
@@ -270,6 +284,9 @@ class DiTActionHead(nn.Module):
             prefix = [self.condition_embedder(condition) + t_emb]
             if self.state_embedder is not None:
                 prefix.append(self.state_embedder(state.to(dtype))[:, None] + t_emb)
+            elif self.state_group_embedders is not None:
+                groups = state.to(dtype).split(self.state_token_sizes, dim=-1)
+                prefix.append(torch.stack([e(g) for e, g in zip(self.state_group_embedders, groups)], 1) + t_emb)
             if self.visual_embedder is not None:
                 visual = visual.to(dtype)
                 if drop_condition is not None:

@@ -34,6 +34,11 @@ class MantisConfig(PreTrainedConfig):
     wrist_image_size: int = 256
     camera_dropout: float = 0.1  # each input camera is blanked with this probability in training
     use_state: bool = False  # the paper uses no robot state
+    # With use_state: split the state vector into consecutive groups of these sizes, one action-head token each
+    # (e.g. 10,15,15,15,6 for FetchPickPlaceZones-v0: gripper, one group per block, the zones); null = one token.
+    # An instruction that names one object of several then selects that object's token by attention, where a single
+    # state token makes "which block" a product of instruction and state features that the head learns slowly.
+    state_token_sizes: list[int] | None = None
     # Execution of the predicted chunks (see temporal_ensemble.py): "chunk" queries every n_action_steps and runs the
     # chunk open loop; "temporal_ensemble" queries every step and averages all predictions of a step with ACT's
     # weights exp(-temporal_ensemble_coeff * i), i = 0 the oldest; "adaptive" is Mantis-ATE: it ensembles like
@@ -220,6 +225,13 @@ class MantisConfig(PreTrainedConfig):
                 "--policy.action_instruction_modulation needs the instruction states: set "
                 "--policy.action_instruction_tokens > 0 (or turn modulation off)."
             )
+        if self.state_token_sizes is not None and (
+            not self.use_state or not self.state_token_sizes or min(self.state_token_sizes) < 1
+        ):
+            raise ValueError(
+                "--policy.state_token_sizes splits the robot state into tokens: it needs --policy.use_state=true "
+                f"and positive group sizes, got {self.state_token_sizes} (use_state={self.use_state})."
+            )
         if self.action_wrist_skip and not self.action_visual_skip:
             raise ValueError(
                 "--policy.action_wrist_skip extends the visual skip path: set --policy.action_visual_skip=true "
@@ -331,6 +343,11 @@ class MantisConfig(PreTrainedConfig):
                 f"--policy.use_state=true needs a '{OBS_STATE}' input feature but the dataset/env has none (its "
                 f"features: {sorted(self.input_features)}): use one that records the state, or set "
                 "--policy.use_state=false."
+            )
+        if self.state_token_sizes is not None and sum(self.state_token_sizes) != self.state_dim:
+            raise ValueError(
+                f"--policy.state_token_sizes={self.state_token_sizes} adds up to {sum(self.state_token_sizes)}, but "
+                f"'{OBS_STATE}' has {self.state_dim} dims: give group sizes that add up to {self.state_dim}."
             )
         if self.action_feature is None:
             raise ValueError(f"Mantis needs an '{ACTION}' output feature.")

@@ -122,6 +122,7 @@ class MantisPolicy(PreTrainedPolicy):
             repeated_diffusion_steps=config.repeated_diffusion_steps,
             condition_dropout=config.condition_dropout,
             state_dim=config.state_dim,
+            state_token_sizes=config.state_token_sizes,
             num_visual_tokens=self._num_skip_visual_tokens(),
             num_instruction_tokens=config.action_instruction_tokens,
             instruction_modulation=config.action_instruction_modulation,
