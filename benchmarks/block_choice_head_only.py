@@ -5,9 +5,10 @@
 Each sample puts a gripper and three blocks at random positions in the state (the tiny preset's 61-d layout of the
 zone task, padded with noise) and an instruction of 12 random filler tokens, one of which names a block. The target
 chunk is the unit step from the gripper towards the named block. The head of the tiny preset's size is trained with
-and without `instruction_modulation`, and every 250 steps it prints how often the sampled chunk heads for the named
-block on 256 fresh samples (chance 1/3). This isolates the instruction x state product that FetchPickPlaceZones-v0
-needs from everything else the policy learns.
+the state as one token or as one token per object (`state_token_sizes`), each with and without
+`instruction_modulation`, and every 250 steps it prints how often the sampled chunk heads for the named block on 256
+fresh samples (chance 1/3). This isolates the instruction x state product that FetchPickPlaceZones-v0 needs from
+everything else the policy learns.
 """
 
 import argparse
@@ -21,8 +22,11 @@ from lerobot_mantis.action_head import DiTActionHead
 WIDTH, TOKENS, CHUNK, STATE_DIM, BLOCKS, VOCAB = 256, 12, 4, 61, 3, 20
 
 
-def make_batch(vocabulary: torch.Tensor, size: int, generator: torch.Generator) -> dict:
-    """States, instruction token states, the named block and the target chunk of `size` samples."""
+def make_batch(
+    vocabulary: torch.Tensor, size: int, generator: torch.Generator, informative: float = 1.0
+) -> dict:
+    """States, instruction token states, the named block and the target chunk of `size` samples. Only the
+    `informative` fraction of them moves towards the named block; the others hold still, as most recorded frames do."""
     blocks = torch.rand(size, BLOCKS, 3, generator=generator) * 2 - 1
     gripper = torch.rand(size, 3, generator=generator) * 2 - 1
     padding = torch.randn(size, STATE_DIM - 3 - 3 * BLOCKS, generator=generator) * 0.1
@@ -30,6 +34,10 @@ def make_batch(vocabulary: torch.Tensor, size: int, generator: torch.Generator) 
     words = torch.randint(BLOCKS, VOCAB, (size, TOKENS), generator=generator)
     words[:, 3] = named  # the colour word's slot in "put the <colour> block ..."
     step = F.normalize(blocks[torch.arange(size), named] - gripper, dim=1)
+    if informative < 1.0:
+        moves = torch.rand(size, 1, generator=generator) < informative
+        step = step * moves
+        padding[:, :1] = moves  # the state tells a moving frame from a still one, as the gripper state does
     return {
         "state": torch.cat([gripper, blocks.flatten(1), padding], 1),
         "instruction": (vocabulary[words], torch.ones(size, TOKENS, dtype=torch.bool)),
@@ -53,7 +61,9 @@ def follow_rate(head: DiTActionHead, condition: torch.Tensor, batch: dict) -> fl
     return float((chosen == batch["named"]).float().mean())
 
 
-def train(modulation: bool, object_tokens: bool, steps: int, batch_size: int) -> list[tuple[int, float]]:
+def train(
+    modulation: bool, object_tokens: bool, steps: int, batch_size: int, informative: float
+) -> list[tuple[int, float]]:
     """Train one head from the same seed; (step, follow rate) every 250 steps. `object_tokens` gives the gripper,
     every block and the padding a state token each."""
     torch.manual_seed(0)
@@ -78,7 +88,7 @@ def train(modulation: bool, object_tokens: bool, steps: int, batch_size: int) ->
     held_out = make_batch(vocabulary, 256, torch.Generator().manual_seed(99))
     rates = []
     for step in tqdm(range(1, steps + 1), desc=f"modulation={modulation} object_tokens={object_tokens}"):
-        batch = make_batch(vocabulary, batch_size, generator)
+        batch = make_batch(vocabulary, batch_size, generator, informative)
         loss = head.loss(
             condition.expand(batch_size, -1, -1),
             batch["actions"],
@@ -100,14 +110,23 @@ def main() -> None:
     )
     parser.add_argument("--steps", type=int, default=1000)
     parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument(
+        "--informative",
+        type=float,
+        default=1.0,
+        help="fraction of training samples that move towards the named block (FetchPickPlaceZones-v0: ~0.15)",
+    )
+    parser.add_argument("--variant", choices=("all", "object-tokens+modulation"), default="all")
     args = parser.parse_args()
-    for object_tokens in (False, True):
-        for modulation in (False, True):
-            for step, rate in train(modulation, object_tokens, args.steps, args.batch_size):
-                print(
-                    f"object tokens={object_tokens!s:5}  instruction_modulation={modulation!s:5}  step {step:5d}  "
-                    f"heads for the named block: {rate:.0%}"
-                )
+    variants = (
+        [(o, m) for o in (False, True) for m in (False, True)] if args.variant == "all" else [(True, True)]
+    )
+    for object_tokens, modulation in variants:
+        for step, rate in train(modulation, object_tokens, args.steps, args.batch_size, args.informative):
+            print(
+                f"object tokens={object_tokens!s:5}  instruction_modulation={modulation!s:5}  step {step:5d}  "
+                f"heads for the named block: {rate:.0%}"
+            )
 
 
 if __name__ == "__main__":

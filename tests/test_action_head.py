@@ -64,11 +64,15 @@ def test_state_token_groups_are_one_token_each_built_from_their_own_dims():
     condition, _ = batch(2)
     state = torch.randn(2, 7, generator=gen(5))
     prefix = []
-    head.blocks[0].register_forward_pre_hook(lambda _, args: prefix.append(args[0][:, N_COND : N_COND + 3].clone()))
+    head.blocks[0].register_forward_pre_hook(
+        lambda _, args: prefix.append(args[0][:, N_COND : N_COND + 3].clone())
+    )
     sampled = head.sample(condition, state=state, generator=gen(), num_inference_steps=1)
     moved = state.clone()
     moved[:, 2:5] += 1.0  # only the second group
-    assert not torch.allclose(sampled, head.sample(condition, state=moved, generator=gen(), num_inference_steps=1))
+    assert not torch.allclose(
+        sampled, head.sample(condition, state=moved, generator=gen(), num_inference_steps=1)
+    )
     unchanged, changed = prefix[0], prefix[1]
     assert torch.equal(unchanged[:, [0, 2]], changed[:, [0, 2]])
     assert not torch.allclose(unchanged[:, 1], changed[:, 1])

@@ -4,10 +4,10 @@ The head is conditioned in context: the [ACT] hidden states of the backbone beco
 carrying the diffusion-timestep embedding) in front of the noisy action tokens, and plain pre-LN transformer
 blocks (no adaLN) mix them by self-attention. Training is ε-MSE on a DDPM cosine schedule with 100 steps;
 inference is 10-step DDIM with η = 0. Beyond the official head (all off by default): the prefix can also hold the
-current frame's visual tokens and the instruction tokens' states (skip paths), the mean instruction state can
-modulate every block (adaLN shift / scale / gate), the head can regress the clean chunk instead of ε
-(`prediction_type="sample"`), and DDIM can clip each step's clean-chunk estimate to [-1, 1]. The layout follows the
-official Mantis/CogACT DiT one-to-one, so a checkpoint converter only renames keys:
+robot state (one token, or one per group of its dims), the current frame's visual tokens and the instruction tokens'
+states (skip paths), the mean instruction state can modulate every block (adaLN shift / scale / gate), the head can
+regress the clean chunk instead of ε (`prediction_type="sample"`), and DDIM can clip each step's clean-chunk estimate
+to [-1, 1]. The layout follows the official Mantis/CogACT DiT one-to-one, so a checkpoint converter only renames keys:
 
     x_embedder.linear        -> action_embedder
     t_embedder.mlp.0 / .2    -> timestep_embedder.linear_1 / .linear_2
@@ -145,7 +145,9 @@ class DiTActionHead(nn.Module):
             nn.Linear(state_dim, hidden_size) if state_dim is not None and not state_token_sizes else None
         )
         self.state_group_embedders = (
-            nn.ModuleList(nn.Linear(size, hidden_size) for size in state_token_sizes) if state_token_sizes else None
+            nn.ModuleList(nn.Linear(size, hidden_size) for size in state_token_sizes)
+            if state_token_sizes
+            else None
         )
         # The visual skip path: the current frame's visual tokens (the backbone's input, of the LLM's width) as
         # extra prefix tokens, each with its own position embedding, so the head can read where things are.
@@ -162,10 +164,7 @@ class DiTActionHead(nn.Module):
         )
         self.null_condition = nn.Parameter(torch.empty(1, condition_dim))
         self.num_prefix_tokens = (
-            num_condition_tokens
-            + len(self.state_token_sizes)
-            + num_visual_tokens
-            + num_instruction_tokens
+            num_condition_tokens + len(self.state_token_sizes) + num_visual_tokens + num_instruction_tokens
         )
         self.pos_embed = nn.Parameter(
             torch.randn(self.num_prefix_tokens + chunk_size, hidden_size) * hidden_size**-0.5
@@ -286,7 +285,10 @@ class DiTActionHead(nn.Module):
                 prefix.append(self.state_embedder(state.to(dtype))[:, None] + t_emb)
             elif self.state_group_embedders is not None:
                 groups = state.to(dtype).split(self.state_token_sizes, dim=-1)
-                prefix.append(torch.stack([e(g) for e, g in zip(self.state_group_embedders, groups)], 1) + t_emb)
+                tokens = [
+                    embed(group) for embed, group in zip(self.state_group_embedders, groups, strict=True)
+                ]
+                prefix.append(torch.stack(tokens, 1) + t_emb)
             if self.visual_embedder is not None:
                 visual = visual.to(dtype)
                 if drop_condition is not None:
