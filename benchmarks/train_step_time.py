@@ -79,11 +79,11 @@ def main(argv: list[str] | None = None) -> None:
     policy.train()
 
     with torch.no_grad():
-        encoded = policy._encode(batch)
+        encoded = policy.encode(batch)
         future = batch[FRONT][:, 1]
         latents = policy.dvf_head.encode_target(future)
         parts = {
-            "backbone forward": timed(lambda: policy._encode(batch), args.steps),
+            "backbone forward": timed(lambda: policy.encode(batch), args.steps),
             "VAE encode (frozen, no_grad)": timed(lambda: policy.dvf_head.encode_target(future), args.steps),
             "DVF head loss (connector + Sana)": timed(
                 lambda: policy.dvf_head.loss(encoded.visual_tokens, encoded.foresight_states, latents),

@@ -166,7 +166,11 @@ def test_classifier_free_guidance():
         head.null_condition.normal_()
     condition, _ = batch()
     plain = head.sample(condition, generator=gen())
-    torch.testing.assert_close(head.sample(condition, generator=gen(), guidance_scale=1.0), plain)
+    # s = 1 is the conditional sample up to rounding: null + (cond - null) runs the batch of 2·B through the blocks,
+    # whose matmuls round differently per CPU (1e-5 seen over 10 DDIM steps).
+    torch.testing.assert_close(
+        head.sample(condition, generator=gen(), guidance_scale=1.0), plain, atol=1e-4, rtol=1e-4
+    )
     guided = head.sample(condition, generator=gen(), guidance_scale=3.0)
     assert guided.shape == plain.shape and torch.isfinite(guided).all()
     assert not torch.allclose(guided, plain)

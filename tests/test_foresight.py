@@ -100,7 +100,7 @@ def test_predicted_video_hook_as_lerobot_eval_collects_it(policy):
     for envs in (None, torch.tensor([False, True, False]), None):
         queried = obs if envs is None else subset(obs, envs)
         before = policy.last_predicted_latents
-        policy.record_predicted_latents(policy._encode(queried), envs)
+        policy.record_predicted_latents(policy.encode(queried), envs)
         latents = policy.last_predicted_latents
         assert latents.shape[:3] == (3, policy.dvf_head.latent_channels, 1)
         if envs is not None:
@@ -119,7 +119,7 @@ def test_predicted_video_hook_as_lerobot_eval_collects_it(policy):
 def test_no_latents_without_save_predicted_video():
     torch.manual_seed(0)
     policy = MantisPolicy(tiny_config())
-    policy.record_predicted_latents(policy._encode(inference_batch()))
+    policy.record_predicted_latents(policy.encode(inference_batch()))
     assert policy.last_predicted_latents is None
 
 

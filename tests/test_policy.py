@@ -311,7 +311,7 @@ def test_instruction_path_reads_the_instruction_tokens_states():
     policy = MantisPolicy(tiny_config(action_instruction_tokens=4))
     batch = inference_batch(2)
     batch["task"] = ["push the block to the red target", "push"]
-    encoded = policy._encode(batch)
+    encoded = policy.encode(batch)
     tokenizer = policy.backbone.processor.tokenizer
     lengths = [len(tokenizer(t, add_special_tokens=False).input_ids) for t in batch["task"]]
     assert encoded.instruction_valid.sum(1).tolist() == [min(4, n) for n in lengths]
@@ -325,9 +325,9 @@ def test_wrist_skip_appends_the_wrist_images_tokens_to_the_visual_skip_path():
     primary, wrist = policy.backbone.num_primary_tokens, policy.backbone.num_wrist_tokens
     assert policy.action_head.num_visual_tokens == primary + wrist
     batch = inference_batch(2)
-    visual = policy.action_head_inputs(batch, policy._encode(batch))["visual"]
+    visual = policy.action_head_inputs(batch, policy.encode(batch))["visual"]
     moved = {**batch, WRIST: batch[WRIST].roll(1, 0)}
-    moved_visual = policy.action_head_inputs(moved, policy._encode(moved))["visual"]
+    moved_visual = policy.action_head_inputs(moved, policy.encode(moved))["visual"]
     assert visual.shape == (2, primary + wrist, policy.backbone.hidden_size)
     assert torch.allclose(visual[:, :primary], moved_visual[:, :primary])
     assert torch.allclose(visual[:, primary:].roll(1, 0), moved_visual[:, primary:])
@@ -358,7 +358,7 @@ def test_embedding_instruction_source_reads_the_instruction_tokens_own_embedding
     ).eval()
     batch = inference_batch(2)
     batch["task"] = ["put the red block in the left zone", "put the blue block"]
-    encoded = policy._encode(batch)
+    encoded = policy.encode(batch)
     tokenizer = policy.backbone.processor.tokenizer
     rows = policy.backbone.vlm.model.get_input_embeddings().weight
     for i, task in enumerate(batch["task"]):

@@ -48,7 +48,7 @@ def conditioning_report(policy, batch: dict, image_keys: list[str], seed: int = 
         "instruction": predict({**inputs, "task": _roll(inputs["task"])}, seed),
     }
     noise_change = (probes["noise_seed"] - reference).pow(2).mean().item()
-    encoded = policy._encode(inputs)
+    encoded = policy.encode(inputs)
     report = {
         "batch_size": truth.shape[0],
         "mse_to_truth": (reference - truth).pow(2).mean().item(),

@@ -287,7 +287,9 @@ class MantisPolicy(PreTrainedPolicy):
         keep = torch.rand(images.shape[0], 1, 1, 1, device=images.device) >= self.config.camera_dropout
         return images * keep
 
-    def _encode(self, batch: dict, gap: int | list[int] | None = None, **backbone_kwargs) -> BackboneOutput:
+    def encode(self, batch: dict, gap: int | list[int] | None = None, **backbone_kwargs) -> BackboneOutput:
+        """Run the backbone on a normalised batch's current frame and instruction: visual tokens, [GAP]/[LAT]/[ACT]
+        states and, when configured, the instruction states (what the conditioning benchmarks inspect)."""
         primary, wrist = self._camera_inputs(batch)
         tasks = batch["task"]
         tasks = [tasks] * primary.shape[0] if isinstance(tasks, str) else list(tasks)
@@ -325,7 +327,7 @@ class MantisPolicy(PreTrainedPolicy):
         else:
             self._validate_batch({k: v for k, v in batch.items() if not k.startswith(ACTION)}, training=False)
         gaps, target_index = self._sample_gaps(batch) if self.stage.multi_gap else (None, None)
-        encoded = self._encode(batch, gap=gaps)
+        encoded = self.encode(batch, gap=gaps)
         # The collapse watch: how much the [ACT] states and visual tokens still differ across the batch.
         terms = []
         parts = {
@@ -420,7 +422,7 @@ class MantisPolicy(PreTrainedPolicy):
         attention that ATE's target patches come from. `envs` (B,) bool says which envs `batch` holds (None = all),
         for the predicted-video latents. `batch` is validated by the caller."""
         self.eval()
-        encoded = self._encode(batch, text_to_image_attention=attention)
+        encoded = self.encode(batch, text_to_image_attention=attention)
         self.record_predicted_latents(encoded, envs)
         chunk = self.action_head.sample(
             encoded.action_states.float(), generator=generator, **self.action_head_inputs(batch, encoded)
@@ -504,7 +506,7 @@ class MantisPolicy(PreTrainedPolicy):
         head (`dvf_num_inference_steps` DPM-Solver steps by default). Training-style (B, T, ...) images use frame 0."""
         self.eval()
         self._validate_batch(batch, training=False)
-        return self._sample_future_latents(self._encode(batch), num_inference_steps, generator)
+        return self._sample_future_latents(self.encode(batch), num_inference_steps, generator)
 
     @torch.no_grad()
     def predict_future_frames(
