@@ -23,7 +23,11 @@ WIDTH, TOKENS, CHUNK, STATE_DIM, BLOCKS, VOCAB = 256, 12, 4, 61, 3, 20
 
 
 def make_batch(
-    vocabulary: torch.Tensor, size: int, generator: torch.Generator, informative: float = 1.0
+    vocabulary: torch.Tensor,
+    size: int,
+    generator: torch.Generator,
+    informative: float = 1.0,
+    flag_moving: bool = False,
 ) -> dict:
     """States, instruction token states, the named block and the target chunk of `size` samples. Only the
     `informative` fraction of them moves towards the named block; the others hold still, as most recorded frames do."""
@@ -38,6 +42,8 @@ def make_batch(
         moves = torch.rand(size, 1, generator=generator) < informative
         step = step * moves
         padding[:, :1] = moves  # the state tells a moving frame from a still one, as the gripper state does
+    elif flag_moving:
+        padding[:, :1] = 1.0  # held-out samples all move, and say so like the training samples do
     return {
         "state": torch.cat([gripper, blocks.flatten(1), padding], 1),
         "instruction": (vocabulary[words], torch.ones(size, TOKENS, dtype=torch.bool)),
@@ -85,7 +91,7 @@ def train(
     optimizer = torch.optim.AdamW(head.parameters(), lr=3e-4, weight_decay=0.1)
     condition = torch.randn(1, head.num_condition_tokens, WIDTH) * 0.1  # [ACT] states that carry nothing
     generator = torch.Generator().manual_seed(1)
-    held_out = make_batch(vocabulary, 256, torch.Generator().manual_seed(99))
+    held_out = make_batch(vocabulary, 256, torch.Generator().manual_seed(99), flag_moving=informative < 1)
     rates = []
     for step in tqdm(range(1, steps + 1), desc=f"modulation={modulation} object_tokens={object_tokens}"):
         batch = make_batch(vocabulary, batch_size, generator, informative)
