@@ -68,7 +68,7 @@ def follow_rate(head: DiTActionHead, condition: torch.Tensor, batch: dict) -> fl
 
 
 def train(
-    modulation: bool, object_tokens: bool, steps: int, batch_size: int, informative: float
+    modulation: bool, object_tokens: bool, steps: int, batch_size: int, informative: float, lr: float
 ) -> list[tuple[int, float]]:
     """Train one head from the same seed; (step, follow rate) every 250 steps. `object_tokens` gives the gripper,
     every block and the padding a state token each."""
@@ -88,7 +88,7 @@ def train(
         prediction_type="sample",
         clip_sample=True,
     )
-    optimizer = torch.optim.AdamW(head.parameters(), lr=3e-4, weight_decay=0.1)
+    optimizer = torch.optim.AdamW(head.parameters(), lr=lr, weight_decay=0.1)
     condition = torch.randn(1, head.num_condition_tokens, WIDTH) * 0.1  # [ACT] states that carry nothing
     generator = torch.Generator().manual_seed(1)
     held_out = make_batch(vocabulary, 256, torch.Generator().manual_seed(99), flag_moving=informative < 1)
@@ -122,13 +122,14 @@ def main() -> None:
         default=1.0,
         help="fraction of training samples that move towards the named block (FetchPickPlaceZones-v0: ~0.15)",
     )
+    parser.add_argument("--lr", type=float, default=3e-4, help="AdamW learning rate (the tiny preset's: 3e-4)")
     parser.add_argument("--variant", choices=("all", "object-tokens+modulation"), default="all")
     args = parser.parse_args()
     variants = (
         [(o, m) for o in (False, True) for m in (False, True)] if args.variant == "all" else [(True, True)]
     )
     for object_tokens, modulation in variants:
-        for step, rate in train(modulation, object_tokens, args.steps, args.batch_size, args.informative):
+        for step, rate in train(modulation, object_tokens, args.steps, args.batch_size, args.informative, args.lr):
             print(
                 f"object tokens={object_tokens!s:5}  instruction_modulation={modulation!s:5}  step {step:5d}  "
                 f"heads for the named block: {rate:.0%}"
