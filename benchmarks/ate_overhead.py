@@ -21,10 +21,12 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from policy_fixtures import inference_batch, tiny_config  # noqa: E402
+from lerobot_mantis.model.image_prep import resize_center_crop
 
-from lerobot_mantis.modeling_mantis import MantisPolicy  # noqa: E402
+sys.path.insert(0, str(Path(__file__).parent))
+from train_step_time import FRONT, WRIST, build_policy  # noqa: E402
+
+TINY_PRESET = Path(__file__).resolve().parents[1] / "configs" / "policy" / "mantis_tiny.json"
 
 
 def cpu_ms(fn) -> float:
@@ -44,20 +46,26 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    policy = MantisPolicy(tiny_config(inference_mode="adaptive")).eval()
+    policy = build_policy(TINY_PRESET, 128, 64, action_dim=4, inference_mode="adaptive").eval()
     backbone = policy.backbone
-    batch = inference_batch(batch_size=args.batch_size)
+    generator = torch.Generator().manual_seed(1)
+    batch = {  # an observation as lerobot-eval hands it to select_action
+        FRONT: torch.rand(args.batch_size, 3, 128, 128, generator=generator),
+        WRIST: torch.rand(args.batch_size, 3, 64, 64, generator=generator),
+        "task": ["push the block to the red target"] * args.batch_size,
+    }
     primary_key = policy.config.camera_keys[0]
     moved = dict(
-        batch, **{primary_key: policy._resize(batch[primary_key].flip(-1), policy.config.primary_image_size)}
+        batch,
+        **{primary_key: resize_center_crop(batch[primary_key].flip(-1), policy.config.primary_image_size)},
     )
-    primary, wrist = policy._camera_inputs(batch)
+    primary, wrist = policy.camera_inputs(batch)
     inputs = backbone.pack(primary, wrist, batch["task"], gap=policy.config.gap)
     schedule = policy.ate_schedule
     everyone = torch.ones(args.batch_size, dtype=torch.bool)
 
     def patch_selection():
-        frames, grid = policy._token_frames(moved)
+        frames, grid = policy.token_frames(moved)
         schedule.due(frames, grid)
         schedule.record(everyone, attention)
 
@@ -69,15 +77,15 @@ def main() -> None:
             backbone.vlm.set_attn_implementation("sdpa")
 
     fns = {
-        "query": lambda: policy._query(batch),
+        "query": lambda: policy.query(batch),
         "backbone": lambda: backbone(inputs),
         "probed": lambda: backbone(inputs, text_to_image_attention=True),
         "eager": eager_backbone,
         "select": patch_selection,
     }
     with torch.no_grad():
-        attention = policy._query(batch, attention=True)[1]
-        frames, grid = policy._token_frames(batch)
+        attention = policy.query(batch, attention=True)[1]
+        frames, grid = policy.token_frames(batch)
         schedule.due(frames, grid)
         schedule.record(everyone, attention)
         for fn in fns.values():  # warm-up
@@ -89,7 +97,7 @@ def main() -> None:
     ms = {name: statistics.median(values) for name, values in timings.items()}
     probe = statistics.median(p - b for p, b in zip(timings["probed"], timings["backbone"], strict=True))
     eager = statistics.median(e - b for e, b in zip(timings["eager"], timings["backbone"], strict=True))
-    layers = len(backbone._attention_modules())
+    layers = len(backbone.attention_modules())
     total = probe + ms["select"]
 
     def share(value: float) -> str:

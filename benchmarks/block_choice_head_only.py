@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from lerobot_mantis.action_head import DiTActionHead
+from lerobot_mantis.model.action_head import DiTActionHead
 
 WIDTH, TOKENS, CHUNK, STATE_DIM, BLOCKS, VOCAB = 256, 12, 4, 61, 3, 20
 
@@ -122,14 +122,18 @@ def main() -> None:
         default=1.0,
         help="fraction of training samples that move towards the named block (FetchPickPlaceZones-v0: ~0.15)",
     )
-    parser.add_argument("--lr", type=float, default=3e-4, help="AdamW learning rate (the tiny preset's: 3e-4)")
+    parser.add_argument(
+        "--lr", type=float, default=3e-4, help="AdamW learning rate (the tiny preset's: 3e-4)"
+    )
     parser.add_argument("--variant", choices=("all", "object-tokens+modulation"), default="all")
     args = parser.parse_args()
     variants = (
         [(o, m) for o in (False, True) for m in (False, True)] if args.variant == "all" else [(True, True)]
     )
     for object_tokens, modulation in variants:
-        for step, rate in train(modulation, object_tokens, args.steps, args.batch_size, args.informative, args.lr):
+        for step, rate in train(
+            modulation, object_tokens, args.steps, args.batch_size, args.informative, args.lr
+        ):
             print(
                 f"object tokens={object_tokens!s:5}  instruction_modulation={modulation!s:5}  step {step:5d}  "
                 f"heads for the named block: {rate:.0%}"

@@ -10,14 +10,13 @@ noise seed. LeRobot loads checkpoints with `strict=False`, so a renamed module w
 weights: the comparison names every missing, extra or changed weight and the largest action difference.
 """
 
-import argparse
 import sys
 from pathlib import Path
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from conditioning import load_batch, load_policy  # noqa: E402
+from conditioning import checkpoint_arguments, load_batch, load_policy  # noqa: E402
 
 
 @torch.no_grad()
@@ -46,9 +45,7 @@ def differences(before: dict, after: dict) -> list[str]:
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy-path", type=Path, required=True)
-    parser.add_argument("--dataset-root", type=Path, required=True)
+    parser = checkpoint_arguments(__doc__)
     action = parser.add_mutually_exclusive_group(required=True)
     action.add_argument("--save", type=Path, help="write the fingerprint here")
     action.add_argument("--compare", type=Path, help="compare with a fingerprint written by --save")

@@ -20,7 +20,25 @@ from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.utils.constants import ACTION
 
-from lerobot_mantis.conditioning import conditioning_report
+from lerobot_mantis.inference.conditioning import conditioning_report
+
+
+def checkpoint_arguments(description: str) -> argparse.ArgumentParser:
+    """The command line every checkpoint diagnostic starts from: `--policy-path` and `--dataset-root`."""
+    parser = argparse.ArgumentParser(
+        description=description, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--policy-path", type=Path, required=True, help="a pretrained_model folder")
+    parser.add_argument("--dataset-root", type=Path, required=True, help="a LeRobotDataset folder")
+    return parser
+
+
+def stack_frames(samples: list[dict], extra_keys: tuple[str, ...] = ()) -> dict:
+    """Dataset items stacked into one batch: the observation keys (no pads), `extra_keys` and the task strings."""
+    keys = [k for k in samples[0] if k.startswith("observation.") and not k.endswith("_is_pad")]
+    batch = {k: torch.stack([s[k] for s in samples]) for k in [*keys, *extra_keys]}
+    batch["task"] = [s["task"] for s in samples]
+    return batch
 
 
 def load_batch(dataset_root: Path, frames: int, seed: int, preprocessor, config) -> dict:
@@ -30,11 +48,7 @@ def load_batch(dataset_root: Path, frames: int, seed: int, preprocessor, config)
     delta_timestamps = {ACTION: [i / fps for i in config.action_delta_indices]}
     dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=delta_timestamps)
     indices = torch.randperm(len(dataset), generator=torch.Generator().manual_seed(seed))[:frames].tolist()
-    samples = [dataset[i] for i in indices]
-    keys = [k for k in samples[0] if k.startswith("observation.") and not k.endswith("_is_pad")]
-    batch = {k: torch.stack([s[k] for s in samples]) for k in [*keys, ACTION]}
-    batch["task"] = [s["task"] for s in samples]
-    return preprocessor(batch)
+    return preprocessor(stack_frames([dataset[i] for i in indices], (ACTION,)))
 
 
 def load_policy(policy_path: Path) -> tuple:
@@ -47,11 +61,7 @@ def load_policy(policy_path: Path) -> tuple:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--policy-path", type=Path, required=True)
-    parser.add_argument("--dataset-root", type=Path, required=True)
+    parser = checkpoint_arguments(__doc__)
     parser.add_argument("--frames", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

@@ -9,9 +9,9 @@ import argparse
 import tempfile
 from pathlib import Path
 
+from lerobot_mantis.datagen.record import record_dataset
 from lerobot_mantis.envs import MULTI_OBJECT_TASKS, SUPPORTED_TASKS
-from lerobot_mantis.experts import expert_success_rate
-from lerobot_mantis.record import record_dataset
+from lerobot_mantis.envs.experts import expert_success_rate
 
 
 def main() -> None:

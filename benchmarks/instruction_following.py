@@ -11,14 +11,13 @@ the side is swapped. `block_follow_rate` / `zone_follow_rate` are the fractions 
 wording says (chance: 1/3 and 1/2); the recorded expert chunks are scored alike as a check of the read-out.
 """
 
-import argparse
 import json
 import re
 from pathlib import Path
 
 import numpy as np
 import torch
-from conditioning import load_policy
+from conditioning import checkpoint_arguments, load_policy, stack_frames
 from lerobot.datasets import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_STATE
 
@@ -47,10 +46,7 @@ class ChunkPredictor:
 
     @torch.no_grad()
     def __call__(self, frame: dict, task: str) -> np.ndarray:
-        observation = {
-            k: v[None] for k, v in frame.items() if k.startswith("observation.") and not k.endswith("_is_pad")
-        }
-        batch = self.preprocessor({**observation, "task": [task]})
+        batch = self.preprocessor(stack_frames([{**frame, "task": task}]))
         batch = {k: v for k, v in batch.items() if not k.startswith(ACTION)}
         generator = torch.Generator().manual_seed(self.seed)
         chunk = self.postprocessor(self.policy.predict_action_chunk(batch, generator=generator))
@@ -92,11 +88,7 @@ def probe_episode(dataset: LeRobotDataset, start: int, end: int, predict: ChunkP
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--policy-path", type=Path, required=True)
-    parser.add_argument("--dataset-root", type=Path, required=True)
+    parser = checkpoint_arguments(__doc__)
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)

@@ -10,14 +10,12 @@ initialised policy of the same config (optionally changed by `--init-overrides`,
 tells whether training sharpened the features.
 """
 
-import argparse
 import dataclasses
 import json
-from pathlib import Path
 
 import numpy as np
 import torch
-from conditioning import load_policy
+from conditioning import checkpoint_arguments, load_policy, stack_frames
 from lerobot.datasets import LeRobotDataset
 from lerobot.utils.constants import OBS_STATE
 from tqdm import tqdm
@@ -34,11 +32,9 @@ def encode(
     """Flattened primary-image visual tokens (N, Np·D) and the raw states (N, S) of the given dataset frames."""
     features, states = [], []
     for start in tqdm(range(0, len(indices), 32), desc="encoding", leave=False):
-        samples = [dataset[int(i)] for i in indices[start : start + 32]]
-        keys = [k for k in samples[0] if k.startswith("observation.") and not k.endswith("_is_pad")]
-        batch = {k: torch.stack([s[k] for s in samples]) for k in keys}
+        batch = stack_frames([dataset[int(i)] for i in indices[start : start + 32]])
         states.append(batch[OBS_STATE].numpy())
-        batch = preprocessor({**batch, "task": [s["task"] for s in samples]})
+        batch = preprocessor(batch)
         with torch.no_grad():
             features.append(policy.encode(batch).visual_tokens.flatten(1).numpy())
     return np.concatenate(features), np.concatenate(states)
@@ -65,11 +61,7 @@ def probe(train: tuple[np.ndarray, np.ndarray], test: tuple[np.ndarray, np.ndarr
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--policy-path", type=Path, required=True)
-    parser.add_argument("--dataset-root", type=Path, required=True)
+    parser = checkpoint_arguments(__doc__)
     parser.add_argument("--train-frames", type=int, default=640)
     parser.add_argument("--test-frames", type=int, default=320)
     parser.add_argument(

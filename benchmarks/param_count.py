@@ -3,24 +3,23 @@
     .venv/bin/python benchmarks/param_count.py [--preset configs/policy/mantis_base.json] [--tolerance 0.05]
 
 The base preset is built with the public configs of Qwen2.5-VL-3B-Instruct, Sana 600M 512px and DC-AE f32c32
-(`lerobot_mantis.paper_configs`), a 12 x 2048 connector and a DiT-L action head, and compared with the paper's
+(`lerobot_mantis.model.paper_parts`), a 12 x 2048 connector and a DiT-L action head, and compared with the paper's
 "3.7B in the backbone, 1.4B in the DVF head, 0.3B in the action head, and 0.3B in the VAE" (5.8B in total).
 Exits with status 1 if a component is off by more than the tolerance.
 """
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-import draccus
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION
 
+from lerobot_mantis.checkpoint.model_card import component_parameters
 from lerobot_mantis.configuration_mantis import MantisConfig
-from lerobot_mantis.hub import component_parameters
+from lerobot_mantis.model.paper_parts import paper_part_configs
 from lerobot_mantis.modeling_mantis import MantisPolicy
-from lerobot_mantis.paper_configs import meta_policy, paper_part_configs
+from lerobot_mantis.tools.meta_policy import meta_policy
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER_BILLIONS = {"backbone": 3.7, "DVF head": 1.4, "action head": 0.3, "VAE": 0.3, "total": 5.8}
@@ -28,10 +27,8 @@ PAPER_BILLIONS = {"backbone": 3.7, "DVF head": 1.4, "action head": 0.3, "VAE": 0
 
 def build_on_meta(preset: Path) -> MantisPolicy:
     """The preset with the paper's part configs and LIBERO-shaped features (two cameras, 7-D action)."""
-    values = json.loads(preset.read_text())
-    values.pop("type", None)
-    config = draccus.decode(MantisConfig, {**values, "device": "cpu"})
-    config = draccus.decode(MantisConfig, {**values, **paper_part_configs(config), "device": "cpu"})
+    config = MantisConfig.from_preset(preset, device="cpu")
+    config = MantisConfig.from_preset(preset, **paper_part_configs(config), device="cpu")
     config.input_features = {
         "observation.images.image": PolicyFeature(FeatureType.VISUAL, (3, 512, 512)),
         "observation.images.image2": PolicyFeature(FeatureType.VISUAL, (3, 256, 256)),

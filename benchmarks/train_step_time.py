@@ -8,27 +8,25 @@ single largest fixed cost on CPU.
 """
 
 import argparse
-import json
 import statistics
 import sys
 import time
 from pathlib import Path
 
-import draccus
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION
 
+from lerobot_mantis.checkpoint.model_card import component_parameters
 from lerobot_mantis.configuration_mantis import MantisConfig
 from lerobot_mantis.modeling_mantis import MantisPolicy
 
 FRONT, WRIST = "observation.images.front", "observation.images.wrist"
 
 
-def build_policy(preset: Path, front: int, wrist: int, action_dim: int) -> MantisPolicy:
-    values = json.loads(preset.read_text())
-    values.pop("type", None)
-    config = draccus.decode(MantisConfig, {**values, "device": "cpu"})
+def build_policy(preset: Path, front: int, wrist: int, action_dim: int, **overrides) -> MantisPolicy:
+    """The preset on the CPU with a front and a wrist camera of these sizes and an `action_dim` action."""
+    config = MantisConfig.from_preset(preset, device="cpu", **overrides)
     config.input_features = {
         FRONT: PolicyFeature(FeatureType.VISUAL, (3, front, front)),
         WRIST: PolicyFeature(FeatureType.VISUAL, (3, wrist, wrist)),
@@ -124,14 +122,7 @@ def main(argv: list[str] | None = None) -> None:
     query_ms = timed(query, args.steps)
     per_step_ms = timed(one_chunk, args.steps) / horizon
 
-    params = {
-        name: sum(p.numel() for p in module.parameters()) / 1e6
-        for name, module in (
-            ("backbone", policy.backbone),
-            ("dvf_head", policy.dvf_head),
-            ("action_head", policy.action_head),
-        )
-    }
+    params = {name: count / 1e6 for name, count in component_parameters(policy).items()}
     print(f"preset {args.preset.name}, batch {args.batch_size}, torch threads {torch.get_num_threads()}")
     print("parameters (M): " + ", ".join(f"{k} {v:.2f}" for k, v in params.items()))
     for name, ms in parts.items():

@@ -28,10 +28,10 @@ from lerobot.envs.utils import preprocess_observation  # noqa: E402
 from lerobot.policies.factory import make_pre_post_processors  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
+from lerobot_mantis.envs.experts import make_expert  # noqa: E402
 from lerobot_mantis.envs.fetch import make_fetch_env  # noqa: E402
-from lerobot_mantis.experts import make_expert  # noqa: E402
+from lerobot_mantis.inference.ate import patch_similarity  # noqa: E402
 from lerobot_mantis.modeling_mantis import MantisPolicy  # noqa: E402
-from lerobot_mantis.temporal_ensemble import patch_similarity  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DEMO_CHECKPOINT = REPO / "outputs/demo/FetchReach-v4/train/checkpoints/last/pretrained_model"
@@ -94,8 +94,8 @@ def main() -> None:
             targets_before = schedule.targets
             policy.select_action(batch)
             if step >= args.steps - args.panels:
-                frames, grid = policy._token_frames(batch)
-                attention = policy._query(batch, attention=True)[1][0]
+                frames, grid = policy.token_frames(batch)
+                attention = policy.query(batch, attention=True)[1][0]
                 similarity = patch_similarity(previous, frames, grid)[0][0] if previous is not None else None
                 shown.append(
                     {

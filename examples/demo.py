@@ -14,7 +14,7 @@ import shutil
 import sys
 from pathlib import Path
 
-from lerobot_mantis.cli_runs import plot_losses, run_logged
+from lerobot_mantis.tools.training_runs import plot_losses, run_logged
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_PRESET = REPO / "configs" / "policy" / "mantis_tiny.json"
@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> None:
     if dataset_root.exists():
         print(f"[1/3] Reusing the recorded dataset at {dataset_root}")
     else:
-        from lerobot_mantis.record import record_dataset
+        from lerobot_mantis.datagen.record import record_dataset
 
         print(f"[1/3] Recording {args.episodes} scripted {args.task} episodes")
         summary = record_dataset(args.task, args.episodes, dataset_root)

@@ -4,7 +4,7 @@
 
 Every `gap` steps of the episode, the DVF head predicts o_{t+gap} from o_t; the strip shows o_t, the real
 o_{t+gap} and the prediction decoded by the DC-AE and by a probe decoder fitted on the other episodes (see
-`lerobot_mantis.foresight`), with PSNR/SSIM per row. `mantis-foresight` compares a trained and an untrained
+`lerobot_mantis.tools.foresight_eval`), with PSNR/SSIM per row. `mantis-foresight` compares a trained and an untrained
 policy over many episodes. Defaults are the outputs of `examples/demo.py` on FetchReach-v4.
 """
 
@@ -14,16 +14,16 @@ from pathlib import Path
 import torch
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 
-from lerobot_mantis.foresight import (
+from lerobot_mantis.model.image_prep import resize_center_crop
+from lerobot_mantis.modeling_mantis import MantisPolicy
+from lerobot_mantis.tools.foresight_eval import (
     LOCAL_REPO_ID,
     ProbeDecoder,
     probe_frames,
     psnr,
-    resize_center_crop,
     ssim,
     write_grid,
 )
-from lerobot_mantis.modeling_mantis import MantisPolicy
 
 DEMO = Path(__file__).resolve().parents[1] / "outputs" / "demo" / "FetchReach-v4"
 

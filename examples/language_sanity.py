@@ -22,15 +22,18 @@ from pathlib import Path
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
-import draccus  # noqa: E402
 import torch  # noqa: E402
 from lerobot.configs.types import FeatureType, PolicyFeature  # noqa: E402
 from lerobot.utils.constants import ACTION, OBS_STATE  # noqa: E402
 
 from lerobot_mantis.configuration_mantis import MantisConfig  # noqa: E402
-from lerobot_mantis.language_data import ConversationDataset, without_answer  # noqa: E402
+from lerobot_mantis.datagen.scene_qa import generate_scene_qa  # noqa: E402
+from lerobot_mantis.language.conversations import (  # noqa: E402
+    ConversationDataset,
+    choice_accuracy,  # noqa: E402
+    without_answer,
+)
 from lerobot_mantis.modeling_mantis import MantisPolicy  # noqa: E402
-from lerobot_mantis.scene_qa import choice_accuracy, generate_scene_qa  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_PRESET = REPO / "configs" / "policy" / "mantis_tiny.json"
@@ -44,9 +47,7 @@ def load_policy(path: Path | None, train_qa: Path) -> MantisPolicy:
         return MantisPolicy.from_pretrained(
             path, config=MantisConfig.from_pretrained(path, cli_overrides=overrides)
         )
-    preset = json.loads(TINY_PRESET.read_text())
-    preset.pop("type")
-    config = draccus.decode(MantisConfig, {**preset, **stage})
+    config = MantisConfig.from_preset(TINY_PRESET, **stage)
     config.input_features = {
         "observation.images.front": PolicyFeature(FeatureType.VISUAL, (3, 128, 128)),
         "observation.images.wrist": PolicyFeature(FeatureType.VISUAL, (3, 64, 64)),

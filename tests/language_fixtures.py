@@ -67,7 +67,7 @@ def conversation_data(tmp_path_factory):
 @pytest.fixture(scope="session")
 def scene_qa_data(tmp_path_factory):
     """A scene-QA set of 16 random FetchPickAndPlace scenes."""
-    from lerobot_mantis.scene_qa import generate_scene_qa
+    from lerobot_mantis.datagen.scene_qa import generate_scene_qa
 
     root = tmp_path_factory.mktemp("scene_qa") / "set"
     generate_scene_qa(root, scenes=16, seed=0, progress=False)

@@ -6,7 +6,7 @@ from lerobot.processor import PolicyProcessorPipeline
 from lerobot.processor.converters import policy_action_to_transition, transition_to_policy_action
 from lerobot.scripts.lerobot_eval import rollout
 
-from lerobot_mantis.experts import make_expert
+from lerobot_mantis.envs.experts import make_expert
 
 
 class ScriptedExperts(torch.nn.Module):

@@ -1,9 +1,7 @@
 """Shared builders for policy tests: the tiny preset with Fetch-shaped features and synthetic batches."""
 
-import json
 from pathlib import Path
 
-import draccus
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION, OBS_STATE
@@ -17,9 +15,7 @@ FRONT_SIZE, WRIST_SIZE, STATE_DIM, ACTION_DIM = 128, 64, 28, 4
 
 def tiny_config(**overrides) -> MantisConfig:
     """The tiny preset from configs/policy/, with Fetch features and CPU device."""
-    preset = json.loads((PRESETS / "mantis_tiny.json").read_text())
-    preset.pop("type")
-    config = draccus.decode(MantisConfig, {**preset, "device": "cpu", **overrides})
+    config = MantisConfig.from_preset(PRESETS / "mantis_tiny.json", **{"device": "cpu", **overrides})
     config.input_features = {
         FRONT: PolicyFeature(FeatureType.VISUAL, (3, FRONT_SIZE, FRONT_SIZE)),
         WRIST: PolicyFeature(FeatureType.VISUAL, (3, WRIST_SIZE, WRIST_SIZE)),

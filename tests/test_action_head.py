@@ -4,7 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from lerobot_mantis.action_head import DiTActionHead
+from lerobot_mantis.model.action_head import DiTActionHead
 
 COND_DIM, ACTION_DIM, CHUNK, N_COND, HIDDEN, HEADS = 16, 3, 4, 2, 64, 4
 

@@ -13,10 +13,10 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 from lerobot.utils.constants import ACTION, OBS_STATE
 from policy_fixtures import FRONT, STATE_DIM, inference_batch, tiny_config, train_batch
 
+from lerobot_mantis.datagen.record import dataset_features
 from lerobot_mantis.envs import FetchEnv
 from lerobot_mantis.modeling_mantis import MantisPolicy
 from lerobot_mantis.processor_mantis import make_mantis_pre_post_processors
-from lerobot_mantis.record import dataset_features
 
 STATS = {
     OBS_STATE: {"mean": torch.zeros(STATE_DIM), "std": torch.ones(STATE_DIM)},

@@ -9,8 +9,9 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import harness  # noqa: E402
-from harness import BUDGETS, Cell, Harness, Run  # noqa: E402
+from bench import cli, commands, measures, plan, results, store, tasks  # noqa: E402
+from bench.plan import BUDGETS, Cell, Run  # noqa: E402
+from bench.runner import Harness  # noqa: E402
 
 SMOKE = BUDGETS["smoke"]
 TRAIN_LOG = """\
@@ -52,19 +53,19 @@ def store_cell(tmp_path: Path, out: Harness, cell: Cell, successes: list[float],
     """Write the cell's result JSON as run_cell does, from lerobot-style eval outputs (one per checkpoint)."""
     log = tmp_path / f"{cell.id}.log"
     log.write_text(TRAIN_LOG)
-    train = {"wall_s": 12.0, "steps": SMOKE.steps, **harness.summarize_train_log(log)}
+    train = {"wall_s": 12.0, "steps": SMOKE.steps, **commands.summarize_train_log(log)}
     steps = [SMOKE.steps * (i + 1) // len(successes) for i in range(len(successes))]
     evaluations = [
         {
             "step": step,
             "wall_s": 2.0,
-            **harness.read_eval(write_eval_info(tmp_path / cell.suite / f"{cell.id}-{step}", s, 10, counts)),
+            **commands.read_eval(write_eval_info(tmp_path / cell.suite / f"{cell.id}-{step}", s, 10, counts)),
         }
         for step, s in zip(steps, successes, strict=True)
     ]
     record = {"expert_success_rate": 1.0, "seconds": 4.0}
-    result = harness.cell_result(cell, SMOKE, record, train, evaluations, cell_s=30.0)
-    harness.write_json(out.cell_path(cell), result)
+    result = measures.cell_result(cell, SMOKE, record, train, evaluations, cell_s=30.0)
+    store.write_json(out.cell_path(cell), result)
     return json.loads(out.cell_path(cell).read_text())
 
 
@@ -99,10 +100,10 @@ def test_finished_training_and_evaluation_are_reused(tmp_path):
     out = no_bin_harness(tmp_path)
     run = Run("mantis", "FetchPush-v4", 0)
     cell = Cell("ablation", run)
-    harness.write_json(out.run_dir(run) / "train.json", {"wall_s": 5.0, "step_s": 0.5, "loss_curve": []})
+    store.write_json(out.run_dir(run) / "train.json", {"wall_s": 5.0, "step_s": 0.5, "loss_curve": []})
     eval_dir = out.run_dir(run) / "eval" / cell.eval_name / f"step{SMOKE.steps:06d}"
-    summary = {"step": SMOKE.steps, "wall_s": 1.0, **harness.read_eval(write_eval_info(eval_dir, 50.0, 2))}
-    harness.write_json(eval_dir.with_suffix(".json"), summary)
+    summary = {"step": SMOKE.steps, "wall_s": 1.0, **commands.read_eval(write_eval_info(eval_dir, 50.0, 2))}
+    store.write_json(eval_dir.with_suffix(".json"), summary)
     (out.dataset_root("FetchPush-v4") / "meta").mkdir(parents=True)
     result = out.run_cell(cell)
     assert result["success"] == 50.0 and result["n_episodes"] == 2
@@ -124,7 +125,7 @@ def test_a_metaworld_evaluation_waits_for_the_one_in_progress(tmp_path, capsys):
         except FileNotFoundError as error:  # the lerobot-eval of no_bin_harness does not exist
             raised.append(error)
 
-    with harness.exclusive(out.metaworld_eval_lock, "held by another evaluation"):
+    with store.exclusive(out.metaworld_eval_lock, "held by another evaluation"):
         waiter = threading.Thread(target=evaluate)
         waiter.start()
         waiter.join(timeout=1.0)
@@ -138,13 +139,13 @@ def test_fetch_evaluations_do_not_wait_for_metaworld_ones(tmp_path):
     out = dataclasses.replace(no_bin_harness(tmp_path), metaworld_eval_lock=tmp_path / "eval.lock")
     cell = Cell("main", Run("act", "FetchPush-v4", 0))
     add_checkpoint(out, cell.run, SMOKE.steps)
-    with harness.exclusive(out.metaworld_eval_lock, "held by a Meta-World evaluation"):
+    with store.exclusive(out.metaworld_eval_lock, "held by a Meta-World evaluation"):
         with pytest.raises(FileNotFoundError, match="lerobot-eval"):
             out.evaluate(cell, SMOKE.steps)
 
 
 def test_an_evaluation_on_its_own_lock_file_does_not_wait(tmp_path):
-    own_lock = harness.parse_args(["--metaworld-eval-lock", str(tmp_path / "own.lock")]).metaworld_eval_lock
+    own_lock = cli.parse_args(["--metaworld-eval-lock", str(tmp_path / "own.lock")]).metaworld_eval_lock
     out = dataclasses.replace(no_bin_harness(tmp_path), metaworld_eval_lock=own_lock)
     cell = Cell("main", Run("act", "button-press-v3", 0))
     add_checkpoint(out, cell.run, SMOKE.steps)
@@ -155,7 +156,7 @@ def test_an_evaluation_on_its_own_lock_file_does_not_wait(tmp_path):
             out.evaluate(cell, SMOKE.steps)
         ran_while_held.append(True)
 
-    with harness.exclusive(tmp_path / "shared.lock", "held by an evaluation on the shared lock"):
+    with store.exclusive(tmp_path / "shared.lock", "held by an evaluation on the shared lock"):
         evaluation = threading.Thread(target=evaluate)
         evaluation.start()
         evaluation.join(timeout=10.0)
@@ -176,7 +177,7 @@ def test_tables_are_built_from_the_cell_jsons(tmp_path):
     store_cell(tmp_path, out, Cell("inference", Run("mantis", "FetchPush-v4", 0), "adaptive"), [70.0], counts)
     store_cell(tmp_path, out, Cell("inference", Run("mantis", "FetchPush-v4", 0), "chunk"), [60.0])
 
-    report = harness.build_report(out.output)
+    report = results.build_report(out.output)
     mantis = next(r for r in report["main"] if r["policy"] == "mantis")
     assert mantis["success"] == 50.0 and mantis["success_std"] == pytest.approx(14.142, abs=1e-3)
     assert mantis["seeds"] == [0, 1] and mantis["n_episodes"] == 20
@@ -189,7 +190,7 @@ def test_tables_are_built_from_the_cell_jsons(tmp_path):
         is None
     )
 
-    markdown, plots = harness.write_report(out.output)
+    markdown, plots = cli.write_report(out.output)
     assert "| FetchPush-v4 | 50.0 ± 14.1 | 30.0 |" in markdown
     assert "| FetchPush-v4 | 0.400 (11.0 M) | 0.400 (11.0 M) |" in markdown
     assert "| FetchPush-v4 | no_dvf | 20.0 | 1 |" in markdown
@@ -208,7 +209,7 @@ def test_tables_are_built_from_the_cell_jsons(tmp_path):
 
 def test_do_nothing_floor_counts_the_scenes_that_start_solved():
     # Evaluation scene 1009 of FetchPush-v4 starts with the puck already on its goal; 1008 does not.
-    floor = harness.do_nothing_success("FetchPush-v4", range(1008, 1010))
+    floor = measures.do_nothing_success("FetchPush-v4", range(1008, 1010))
     assert floor["solved"] == [False, True] and floor["success"] == 50.0
 
 
@@ -216,9 +217,9 @@ def test_do_nothing_floor_is_stored_once_and_shown_next_to_the_policies(tmp_path
     out = no_bin_harness(tmp_path)
     store_cell(tmp_path, out, Cell("main", Run("mantis", "FetchPush-v4", 0), convergence=True), [10.0])
     stored = {"task": "FetchPush-v4", "seeds": [1000, 1001], "solved": [False, True], "success": 50.0}
-    harness.write_json(out.output / "baselines" / "do_nothing-FetchPush-v4.json", stored)
+    store.write_json(out.output / "baselines" / "do_nothing-FetchPush-v4.json", stored)
     assert out.do_nothing("FetchPush-v4") == stored  # read back, not recomputed
-    markdown, plots = harness.write_report(out.output)
+    markdown, plots = cli.write_report(out.output)
     assert "| task | Mantis-tiny | do nothing (zero actions) |" in markdown
     assert "| FetchPush-v4 | 10.0 | 50.0 |" in markdown
     assert "success_per_task.png" in {p.name for p in plots}
@@ -231,14 +232,14 @@ def test_final_evaluation_reuses_its_own_episodes_and_is_shown_with_its_floor(tm
     store_cell(tmp_path, out, cell, [10.0])
     # The wider evaluation has its own folder, so the checkpoint's budget-sized evaluation is not taken for it.
     eval_dir = out.run_dir(cell.run) / "eval" / cell.eval_name / f"step{SMOKE.steps:06d}-30episodes"
-    summary = {"step": SMOKE.steps, "wall_s": 1.0, **harness.read_eval(write_eval_info(eval_dir, 40.0, 30))}
-    harness.write_json(eval_dir.with_suffix(".json"), summary)
+    summary = {"step": SMOKE.steps, "wall_s": 1.0, **commands.read_eval(write_eval_info(eval_dir, 40.0, 30))}
+    store.write_json(eval_dir.with_suffix(".json"), summary)
     floor = {"task": "FetchPush-v4", "seeds": list(range(1000, 1030)), "solved": [True] + [False] * 29}
-    harness.write_json(out.output / "final" / "do_nothing-FetchPush-v4.json", floor | {"success": 100 / 30})
+    store.write_json(out.output / "final" / "do_nothing-FetchPush-v4.json", floor | {"success": 100 / 30})
     result = out.final_evaluation(cell)  # no lerobot-eval here: both are read back
     assert result["success"] == 40.0 and result["n_episodes"] == 30 and result["do_nothing"] == 100 / 30
     assert out.final_path(cell).exists()
-    markdown, _ = harness.write_report(out.output)
+    markdown, _ = cli.write_report(out.output)
     assert "### Final checkpoints (step 10) on 30 evaluation scenes (seeds 1000-1029)" in markdown
     assert "| FetchPush-v4 | 40.0 (12/30) | 3.3 (1/30) |" in markdown
     assert "| FetchPush-v4 | 10.0 |" in markdown  # the per-checkpoint table keeps the budget's episodes
@@ -253,14 +254,14 @@ def test_every_policy_trains_on_the_same_data_steps_and_seed(tmp_path):
         f"--batch_size={budget.batch_size}",
         "--seed=2",
     }
-    for policy in harness.POLICIES:
-        args = harness.train_args(policy, "benchmark", "vanilla", root, tmp_path / policy, budget, seed=2)
+    for policy in plan.POLICIES:
+        args = plan.train_args(policy, "benchmark", "vanilla", root, tmp_path / policy, budget, seed=2)
         assert shared <= set(args)
         if policy != "mantis":
             assert "--policy.pretrained_backbone_weights=null" in args  # offline: no ImageNet download
-    flawed = harness.train_args("mantis", "benchmark", "flawed_dvf", root, tmp_path / "f", budget, seed=2)
+    flawed = plan.train_args("mantis", "benchmark", "flawed_dvf", root, tmp_path / "f", budget, seed=2)
     assert "--policy.dvf_residual=false" in flawed
-    language = harness.train_args(
+    language = plan.train_args(
         "mantis", "benchmark", "language", root, tmp_path / "l", budget, 2, tmp_path / "qa.json"
     )
     assert f"--policy.language_data_path={tmp_path / 'qa.json'}" in language
@@ -268,28 +269,24 @@ def test_every_policy_trains_on_the_same_data_steps_and_seed(tmp_path):
 
 def test_plan_covers_the_suites(tmp_path):
     budget = BUDGETS["quick"]
-    cells, skipped = harness.plan_cells(budget, harness.SUITES, harness.POLICIES, language_data=None)
-    by_suite = {suite: [c for c in cells if c.suite == suite] for suite in harness.SUITES}
+    cells, skipped = plan.plan_cells(budget, plan.SUITES, plan.POLICIES, language_data=None)
+    by_suite = {suite: [c for c in cells if c.suite == suite] for suite in plan.SUITES}
     assert len(by_suite["main"]) == len(budget.tasks) * 3 * len(budget.seeds)
-    assert {c.run.variant for c in by_suite["ablation"]} == set(harness.ABLATIONS)
+    assert {c.run.variant for c in by_suite["ablation"]} == set(plan.ABLATIONS)
     assert len(by_suite["ablation"]) == 3 * len(budget.ablation_seeds) >= 9
     assert not by_suite["instructions"] and any("--language-data" in note for note in skipped)
     assert len({c.id for c in cells if c.suite == "main"}) == len(by_suite["main"])
 
-    full, _ = harness.plan_cells(BUDGETS["full"], ("main",), harness.POLICIES, language_data=None)
-    assert {c.run.task for c in full} == set(BUDGETS["full"].fetch_tasks) | set(harness.BENCHMARK_TASKS)
+    full, _ = plan.plan_cells(BUDGETS["full"], ("main",), plan.POLICIES, language_data=None)
+    assert {c.run.task for c in full} == set(BUDGETS["full"].fetch_tasks) | set(tasks.BENCHMARK_TASKS)
     # Meta-World's 500-step failed episodes are too slow on a CPU to evaluate every checkpoint.
-    assert {c.convergence for c in full if harness.is_metaworld(c.run.task)} == {False}
-    assert {c.convergence for c in full if not harness.is_metaworld(c.run.task)} == {True}
+    assert {c.convergence for c in full if tasks.is_metaworld(c.run.task)} == {False}
+    assert {c.convergence for c in full if not tasks.is_metaworld(c.run.task)} == {True}
 
-    with_language, _ = harness.plan_cells(budget, ("instructions",), harness.POLICIES, tmp_path / "qa")
-    fields = harness.mantis_config_fields()
-    if {"language_data_path", "language_loss_weight"} <= fields:
-        assert {(c.run.variant, c.instruction_set) for c in with_language} == {
-            (v, s) for v in ("language", "vanilla") for s in harness.INSTRUCTION_SETS
-        }
-    else:
-        assert not with_language
+    with_language, _ = plan.plan_cells(budget, ("instructions",), plan.POLICIES, tmp_path / "qa")
+    assert {(c.run.variant, c.instruction_set) for c in with_language} == {
+        (v, s) for v in ("language", "vanilla") for s in plan.INSTRUCTION_SETS
+    }
 
 
 def test_output_folder_refuses_another_budget(tmp_path):
@@ -300,10 +297,10 @@ def test_output_folder_refuses_another_budget(tmp_path):
 
 
 def test_eval_summary_tolerates_missing_inference_counts(tmp_path):
-    plain = harness.read_eval(write_eval_info(tmp_path / "a", 40.0, 5))
+    plain = commands.read_eval(write_eval_info(tmp_path / "a", 40.0, 5))
     assert plain["success"] == 40.0 and "inferences_per_episode" not in plain
     counts = {"mean_inferences_per_episode": 7.0, "inferences_per_step": 0.14}
-    counted = harness.read_eval(write_eval_info(tmp_path / "b", 40.0, 5, counts))
+    counted = commands.read_eval(write_eval_info(tmp_path / "b", 40.0, 5, counts))
     assert counted["inferences_per_episode"] == 7.0 and counted["inferences_per_step"] == 0.14
 
 
@@ -323,7 +320,7 @@ def test_harness_end_to_end_on_a_micro_budget(tmp_path):
         "--final-eval-episodes=2",
         f"--output={output}",
     ]
-    assert harness.main(argv) == 0
+    assert cli.main(argv) == 0
     (result_path,) = (output / "cells" / "main").glob("*.json")
     result = json.loads(result_path.read_text())
     assert [p["step"] for p in result["convergence"]] == [1, 2] and result["n_episodes"] == 1
@@ -333,7 +330,7 @@ def test_harness_end_to_end_on_a_micro_budget(tmp_path):
     # The final checkpoint's action error on held-out expert episodes: every frame of the 5 episodes (50 steps each).
     (error_path,) = (output / "action_error").glob("*.json")
     error = json.loads(error_path.read_text())
-    assert error["policy"] == "mantis" and error["frames"] == harness.HELD_OUT_EPISODES * 50
+    assert error["policy"] == "mantis" and error["frames"] == tasks.HELD_OUT_EPISODES * 50
     assert 0.0 < error["action_mse"] < 4.0  # actions live in [-1, 1]
     assert f"| FetchReach-v4 | Mantis-tiny | vanilla | {error['action_mse']:.4f} | 1 |" in markdown
     constant = json.loads((output / "baselines" / "constant_actions-FetchReach-v4.json").read_text())
@@ -345,5 +342,5 @@ def test_harness_end_to_end_on_a_micro_budget(tmp_path):
     final = json.loads(final_path.read_text())
     assert final["n_episodes"] == 2 and final["step"] == 2
     assert "on 2 evaluation scenes (seeds 1000-1001)" in markdown
-    assert harness.main(argv) == 0  # resumed: the finished cell is read back, not recomputed
+    assert cli.main(argv) == 0  # resumed: the finished cell is read back, not recomputed
     assert json.loads(result_path.read_text()) == result

@@ -4,7 +4,7 @@ import sys
 
 import pytest
 
-from lerobot_mantis.cli_runs import EVALUATION_ENV, run_logged
+from lerobot_mantis.tools.training_runs import EVALUATION_ENV, run_logged
 
 PRINT_ENV = "import os; print(os.environ['HF_HUB_OFFLINE'], os.environ['MALLOC_MMAP_THRESHOLD_'])"
 

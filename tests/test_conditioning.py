@@ -3,7 +3,7 @@
 import torch
 from policy_fixtures import FRONT, WRIST, tiny_config, train_batch
 
-from lerobot_mantis.conditioning import conditioning_report, relative_spread
+from lerobot_mantis.inference.conditioning import conditioning_report, relative_spread
 from lerobot_mantis.modeling_mantis import MantisPolicy
 
 

@@ -32,7 +32,8 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from transformers import AutoProcessor, PreTrainedModel, Qwen2_5_VLForConditionalGeneration
 
-from lerobot_mantis.convert_official import (
+from lerobot_mantis.modeling_mantis import MantisPolicy
+from lerobot_mantis.tools.convert_official import (
     convert_official,
     infer_architecture,
     load_action_stats,
@@ -40,8 +41,7 @@ from lerobot_mantis.convert_official import (
     plugin_checkpoint,
     template_config,
 )
-from lerobot_mantis.modeling_mantis import MantisPolicy
-from lerobot_mantis.paper_configs import meta_policy
+from lerobot_mantis.tools.meta_policy import meta_policy
 
 CAMERAS = {FRONT: (3, FRONT_SIZE, FRONT_SIZE), WRIST: (3, WRIST_SIZE, WRIST_SIZE)}
 ACTION_MIN = torch.tensor([-1.0, -2.0, -0.5, 0.0])

@@ -1,21 +1,32 @@
 """DVF head and connector: shapes, freezing, flawed-DVF, padding mask, flow-matching maths, overfitting."""
 
+import json
 import math
+from pathlib import Path
 
 import pytest
 import torch
 
-from lerobot_mantis.connector import Connector
-from lerobot_mantis.dvf_head import (
+from lerobot_mantis.configuration_mantis import PAPER_SANA
+from lerobot_mantis.model.connector import Connector
+from lerobot_mantis.model.dvf_head import (
     SANA_600M_512PX_CONFIG,
     DVFHead,
-    paper_sana_source,
-    tiny_sana_config,
-    tiny_vae_config,
 )
 
 COND_DIM, CAPTION, IMAGE = 64, 128, 64
 B, NV, NQ = 3, 10, 6
+TINY_PRESET = json.loads((Path(__file__).parents[1] / "configs" / "policy" / "mantis_tiny.json").read_text())
+
+
+def tiny_sana_config(caption_channels: int) -> dict:
+    """The tiny preset's random-init Sana (4 layers, width 256) for another caption width."""
+    return {**TINY_PRESET["sana_config"], "caption_channels": caption_channels}
+
+
+def tiny_vae_config() -> dict:
+    """The tiny preset's random-init DC-AE (f8, 32 latent channels)."""
+    return TINY_PRESET["vae_config"]
 
 
 def make_head(seed: int = 0, **kwargs) -> DVFHead:
@@ -277,27 +288,9 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients():
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-6)
 
 
-def test_guidance_needs_the_empty_caption_branch():
-    dvf = make_head()
-    visual, queries, _ = make_batch()
-    with pytest.raises(ValueError, match="negative_query_states"):
-        dvf.sample(visual, queries, num_inference_steps=2, guidance_scale=3.0)
-    guided = dvf.sample(
-        visual,
-        queries,
-        2,
-        guidance_scale=3.0,
-        generator=gen(),
-        negative_query_states=torch.randn_like(queries),
-    )
-    plain = dvf.sample(visual, queries, 2, generator=gen())
-    assert guided.shape == plain.shape and not torch.allclose(guided, plain)
-
-
-@pytest.mark.filterwarnings("ignore:The `local_dir_use_symlinks` argument is deprecated")
 def test_pretrained_source_fails_clearly_offline():
     with pytest.raises(OSError, match="tiny preset"):
-        DVFHead(COND_DIM, sana_pretrained=paper_sana_source.repo_id, vae_config=tiny_vae_config())
+        DVFHead(COND_DIM, sana_pretrained=PAPER_SANA, vae_config=tiny_vae_config())
     with pytest.raises(ValueError, match="exactly one"):
         DVFHead(COND_DIM, vae_config=tiny_vae_config())
 

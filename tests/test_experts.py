@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from lerobot_mantis.envs import SUPPORTED_TASKS, make_fetch_env
-from lerobot_mantis.experts import expert_success_rate, make_expert
+from lerobot_mantis.envs.experts import expert_success_rate, make_expert
 
 # Evaluation-range seeds (lerobot-eval starts at 1000), disjoint from the recording seeds 0, 1, ...
 SEEDS = range(1000, 1025)

@@ -11,16 +11,16 @@ from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.datasets import LeRobotDataset
 from lerobot_eval_rollout import ScriptedExperts, eval_rollout
 
+from lerobot_mantis.datagen.record import main as record_main
+from lerobot_mantis.datagen.record import record_dataset
 from lerobot_mantis.envs import MULTI_OBJECT_TASKS, STATE_DIMS, FetchEnv, make_fetch_env
+from lerobot_mantis.envs.experts import expert_success_rate, make_expert
 from lerobot_mantis.envs.fetch_multi import block_positions, destination_positions
 from lerobot_mantis.envs.instructions import (
     MULTI_OBJECT_INSTRUCTION_SETS,
     MULTI_OBJECT_INSTRUCTIONS,
     multi_object_instruction_table,
 )
-from lerobot_mantis.experts import expert_success_rate, make_expert
-from lerobot_mantis.record import main as record_main
-from lerobot_mantis.record import record_dataset
 
 PUSH, ZONES = MULTI_OBJECT_TASKS
 README = Path(__file__).parents[1] / "src" / "lerobot_mantis" / "envs" / "README_multi_object.md"

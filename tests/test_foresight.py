@@ -8,9 +8,9 @@ import torch.nn.functional as F
 from PIL import Image
 from policy_fixtures import inference_batch, tiny_config, train_batch
 
-from lerobot_mantis.foresight import ProbeDecoder, psnr, run_foresight, ssim, untrained_like
+from lerobot_mantis.datagen.record import record_dataset
 from lerobot_mantis.modeling_mantis import MantisPolicy
-from lerobot_mantis.record import record_dataset
+from lerobot_mantis.tools.foresight_eval import ProbeDecoder, psnr, run_foresight, ssim, untrained_like
 
 
 @pytest.fixture(scope="module")

@@ -16,8 +16,8 @@ from lerobot.utils.constants import ACTION
 from policy_fixtures import tiny_config
 from train_runs import BIN, DATASET_REPO_ID, run, tiny_dataset, train_args
 
-from lerobot_mantis.hub import publish
 from lerobot_mantis.modeling_mantis import MantisPolicy
+from lerobot_mantis.tools.push import publish
 
 PUBLISHED = {
     "README.md",
@@ -109,7 +109,7 @@ def test_mantis_push_uploads_the_folder_and_card_to_a_hub(pretrained, tmp_path):
         command = [
             sys.executable,
             "-m",
-            "lerobot_mantis.hub",
+            "lerobot_mantis.tools.push",
             str(pretrained),
             "--repo-id",
             "standin-user/mantis-tiny",

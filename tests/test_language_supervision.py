@@ -8,16 +8,16 @@ import torch
 from PIL import Image
 from policy_fixtures import SPREADS, tiny_config, train_batch
 
-from lerobot_mantis.backbone import MantisBackbone
-from lerobot_mantis.language_data import IGNORE_INDEX, ConversationDataset, assistant_labels
-from lerobot_mantis.modeling_mantis import MantisPolicy
-from lerobot_mantis.scene_qa import (
+from lerobot_mantis.datagen.scene_qa import (
     MIN_VISIBLE_PIXELS,
     QUESTIONS,
     SceneFacts,
     generate_scene_qa,
     scene_questions,
 )
+from lerobot_mantis.language.conversations import IGNORE_INDEX, ConversationDataset, assistant_labels
+from lerobot_mantis.model.backbone import MantisBackbone
+from lerobot_mantis.modeling_mantis import MantisPolicy
 
 pytest_plugins = ("language_fixtures",)  # conversation_data, scene_qa_data
 

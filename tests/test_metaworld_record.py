@@ -1,5 +1,8 @@
 """The Meta-World recorder writes what LeRobot's built-in `--env.type=metaworld` feeds a policy."""
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from lerobot.datasets import LeRobotDataset
@@ -7,9 +10,10 @@ from lerobot.envs.configs import MetaworldEnv
 from lerobot.envs.utils import env_to_policy_features
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
-from lerobot_mantis.metaworld_record import BENCHMARK_TASKS, metaworld_env_config, record_metaworld_dataset
-from lerobot_mantis.record import dataset_features
+from lerobot_mantis.datagen.metaworld_record import metaworld_env_config, record_metaworld_dataset
+from lerobot_mantis.datagen.record import dataset_features
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 TASK = "drawer-open-v3"
 
 
@@ -20,6 +24,8 @@ def test_dataset_features_are_the_builtin_env_policy_features():
 
 
 def test_benchmark_subset_spans_the_difficulty_groups():
+    from bench.tasks import BENCHMARK_TASKS
+
     assert len(BENCHMARK_TASKS) == 5
     assert set(BENCHMARK_TASKS.values()) == {"easy", "medium", "hard", "very_hard"}
 

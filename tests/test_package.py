@@ -27,7 +27,7 @@ def test_importing_the_plugin_registers_no_optimizer_hook_and_leaves_mujoco_gl_a
         "import os; from torch.optim import optimizer as o; "
         "hooks = lambda: len(o._global_optimizer_pre_hooks) + len(o._global_optimizer_post_hooks); before = hooks(); "
         "from lerobot.utils.import_utils import register_third_party_plugins; register_third_party_plugins(); "
-        "import lerobot_mantis.modeling_mantis, lerobot_mantis.record, lerobot_mantis.hub; "
+        "import lerobot_mantis.modeling_mantis, lerobot_mantis.datagen.record, lerobot_mantis.tools.push; "
         "print(hooks() - before, os.environ.get('MUJOCO_GL'))"
     )
     assert run_without_mujoco_gl(code)[-2:] == ["0", "None"]

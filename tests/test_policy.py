@@ -335,6 +335,24 @@ def test_wrist_skip_appends_the_wrist_images_tokens_to_the_visual_skip_path():
     assert without.action_head.num_visual_tokens == primary
 
 
+def test_action_guidance_scale_reaches_the_sampled_chunk():
+    torch.manual_seed(0)
+    policy = MantisPolicy(tiny_config())
+    with torch.no_grad():  # the head's zero-initialised output layers would predict 0 whatever the guidance
+        for parameter in policy.action_head.parameters():
+            if not parameter.any():
+                parameter.normal_(0, 0.05, generator=torch.Generator().manual_seed(0))
+    batch = inference_batch()
+    chunks = {}
+    for scale in (0.0, 1.0, 3.0):
+        policy.config.action_guidance_scale = scale
+        chunks[scale] = policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(chunks[1.0], chunks[0.0], atol=1e-4, rtol=1e-4)  # s = 1 is no guidance
+    assert (chunks[3.0] - chunks[0.0]).abs().max() > 1e-3
+    with pytest.raises(ValueError, match="action_guidance_scale must be >= 0"):
+        MantisConfig(action_guidance_scale=-1.0)
+
+
 def test_skip_and_modulation_fields_that_need_another_field_say_which():
     for overrides, needed in (
         (

@@ -13,8 +13,8 @@ import pytest
 import torch
 from lerobot.datasets import LeRobotDataset
 
+from lerobot_mantis.datagen.record import main, record_dataset
 from lerobot_mantis.envs import INSTRUCTIONS, STATE_DIMS
-from lerobot_mantis.record import main, record_dataset
 
 TASK = "FetchPickAndPlace-v4"
 FPS = 25

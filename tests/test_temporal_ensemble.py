@@ -8,14 +8,10 @@ from lerobot.policies.act.modeling_act import ACTTemporalEnsembler
 from policy_fixtures import FRONT, inference_batch, tiny_config
 
 from lerobot_mantis.configuration_mantis import MantisConfig
-from lerobot_mantis.evaluate import episode_counts
+from lerobot_mantis.inference.ate import AdaptiveSchedule, dynamic_patches, target_patches
+from lerobot_mantis.inference.temporal_ensemble import TemporalEnsembler
 from lerobot_mantis.modeling_mantis import MantisPolicy
-from lerobot_mantis.temporal_ensemble import (
-    AdaptiveSchedule,
-    TemporalEnsembler,
-    dynamic_patches,
-    target_patches,
-)
+from lerobot_mantis.tools.mantis_eval import episode_counts
 
 CHUNK, ACTION_DIM = 4, 3
 
@@ -151,9 +147,9 @@ def test_text_to_image_attention_equals_eager_attention_on_the_tiny_backbone(pol
     batch = inference_batch(batch_size=2)
     batch["task"] = ["push the block to the red target", "lift"]
     backbone = policy.backbone
-    primary, wrist = policy._camera_inputs(batch)
+    primary, wrist = policy.camera_inputs(batch)
     inputs = backbone.pack(primary, wrist, batch["task"], gap=policy.config.gap)
-    frames, grid = policy._token_frames(batch)
+    frames, grid = policy.token_frames(batch)
     layers = [1, 3]
     try:
         with torch.no_grad():

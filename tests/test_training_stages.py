@@ -12,10 +12,10 @@ import torch
 from lerobot.utils.constants import ACTION
 from policy_fixtures import FRONT, PRESETS, SPREADS, tiny_config, train_batch
 
-from lerobot_mantis.backbone import MetaQueryTokens
 from lerobot_mantis.configuration_mantis import MantisConfig
+from lerobot_mantis.model.backbone import MetaQueryTokens
 from lerobot_mantis.modeling_mantis import MantisPolicy
-from lerobot_mantis.training_stages import DECAYED_ROWS_KEY
+from lerobot_mantis.training.stages import DECAYED_ROWS_KEY
 
 pytest_plugins = ("language_fixtures",)  # conversation_data, scene_qa_data
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")
@@ -235,7 +235,7 @@ def test_stages_chain_through_checkpoints(tmp_path, conversation_data):
 @pytest.mark.slow
 def test_lerobot_train_runs_the_three_stages_in_a_chain(tmp_path, scene_qa_data):
     """Stage 1 -> 2 -> 3 with real lerobot-train on recorded Fetch data, each from the previous checkpoint."""
-    from lerobot_mantis.record import record_dataset
+    from lerobot_mantis.datagen.record import record_dataset
 
     dataset = tmp_path / "fetch"
     record_dataset("FetchPush-v4", episodes=2, root=dataset, progress=False)

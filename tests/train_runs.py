@@ -7,7 +7,7 @@ from pathlib import Path
 
 from policy_fixtures import PRESETS
 
-from lerobot_mantis.record import record_dataset
+from lerobot_mantis.datagen.record import record_dataset
 
 BIN = Path(sys.executable).parent
 DATASET_REPO_ID = "local/reach-tiny"

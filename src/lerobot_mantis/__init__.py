@@ -5,8 +5,9 @@ pipelines name it, so it must be registered before one is loaded); the model cod
 factory (`modeling_mantis`).
 """
 
+from lerobot_mantis.configuration_mantis import MantisConfig
+from lerobot_mantis.processor_mantis import GripperBinarizerStep  # noqa: F401  (registers mantis_gripper_binarizer)
+
 from . import envs  # noqa: F401  (registers --env.type=fetch)
-from .configuration_mantis import MantisConfig
-from .processor_mantis import GripperBinarizerStep  # noqa: F401  (registers mantis_gripper_binarizer)
 
 __all__ = ["MantisConfig"]

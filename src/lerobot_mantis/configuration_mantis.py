@@ -6,14 +6,17 @@ head over 4-step chunks. `configs/policy/mantis_tiny.json` swaps every pretraine
 config that trains on a CPU and needs no download.
 """
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 
+import draccus
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
-from .training_stages import MantisAdamWConfig, get_stage
+from lerobot_mantis.training.stages import MantisAdamWConfig, get_stage
 
 PAPER_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
 PAPER_SANA = "Efficient-Large-Model/Sana_600M_512px_diffusers"
@@ -39,7 +42,7 @@ class MantisConfig(PreTrainedConfig):
     # An instruction that names one object of several then selects that object's token by attention, where a single
     # state token makes "which block" a product of instruction and state features that the head learns slowly.
     state_token_sizes: list[int] | None = None
-    # Execution of the predicted chunks (see temporal_ensemble.py): "chunk" queries every n_action_steps and runs the
+    # Execution of the predicted chunks (see inference/): "chunk" queries every n_action_steps and runs the
     # chunk open loop; "temporal_ensemble" queries every step and averages all predictions of a step with ACT's
     # weights exp(-temporal_ensemble_coeff * i), i = 0 the oldest; "adaptive" is Mantis-ATE: it ensembles like
     # "temporal_ensemble" but queries every step only while the moving patches overlap the instruction's target
@@ -119,6 +122,9 @@ class MantisConfig(PreTrainedConfig):
     action_num_inference_steps: int = 10
     repeated_diffusion_steps: int = 8
     condition_dropout: float = 0.1
+    # Classifier-free guidance of the sampled chunk with the null condition that condition_dropout trains:
+    # ε_null + s·(ε_cond − ε_null). 0 samples conditionally (the official setting); s = 1 equals that too.
+    action_guidance_scale: float = 0.0
     # The action head also attends to the current primary frame's visual tokens (a skip path, as the DVF head has).
     # A random-init backbone's [ACT] states carry no "where": at init its attention is near uniform, so they pool
     # the image tokens like a bag, and Qwen2.5-VL has no absolute position embedding to break the tie. A
@@ -158,11 +164,11 @@ class MantisConfig(PreTrainedConfig):
     # continued in another stage gets that stage's default.
     language_loss_weight: float | None = None
 
-    # Progressive training recipe (see training_stages.py): "stage1" (DVF only, multi-gap, backbone and action head
+    # Progressive training recipe (see training/stages.py): "stage1" (DVF only, multi-gap, backbone and action head
     # frozen), "stage2" (+ action, backbone frozen), "stage3" (+ language, LLM trains), "finetune" (LLM trains).
     training_stage: str = "finetune"
     stage1_gaps: list[int] | None = None  # gaps drawn per sample in stage1; None = 1..max_gap
-    # Language supervision: conversations (LLaVA layout, see language_data.py) mixed into every training step.
+    # Language supervision: conversations (LLaVA layout, see language/conversations.py) mixed into every training step.
     language_data_path: str | None = None
     language_batch_size: int | None = None  # conversations per step; None = one per robot sample (the paper)
     language_max_tokens: int = 2048  # longer conversations are cut after this many tokens (images stay whole)
@@ -201,6 +207,10 @@ class MantisConfig(PreTrainedConfig):
         if not 0 <= self.ate_dynamic_fraction <= 1:
             raise ValueError(
                 f"--policy.ate_dynamic_fraction must lie in [0, 1], got {self.ate_dynamic_fraction} (the paper uses 0.12)."
+            )
+        if self.action_guidance_scale < 0:
+            raise ValueError(
+                f"--policy.action_guidance_scale must be >= 0 (0 turns guidance off), got {self.action_guidance_scale}."
             )
         if self.ate_attention_layers is not None and (
             not self.ate_attention_layers
@@ -351,6 +361,14 @@ class MantisConfig(PreTrainedConfig):
             )
         if self.action_feature is None:
             raise ValueError(f"Mantis needs an '{ACTION}' output feature.")
+
+    @classmethod
+    def from_preset(cls, preset: str | Path, **overrides) -> "MantisConfig":
+        """The config a preset file (`configs/policy/*.json`, as `--policy=include` reads it) describes, with
+        `overrides` on top; input and output features stay empty until a dataset or env sets them."""
+        values = json.loads(Path(preset).read_text())
+        values.pop("type", None)
+        return draccus.decode(cls, {**values, **overrides})
 
     @property
     def action_dim(self) -> int:

@@ -16,20 +16,20 @@ from huggingface_hub import ModelCard
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
-from torchvision.transforms import InterpolationMode
-from torchvision.transforms.v2 import functional as TF  # noqa: N812
 
-from .action_head import DiTActionHead
-from .backbone import BackboneOutput, MantisBackbone
-from .checkpoint import check_checkpoint
-from .conditioning import relative_spread
-from .configuration_mantis import MantisConfig
-from .dvf_head import DVFHead
-from .hub import mantis_model_card, redact_local_paths
-from .language_data import ConversationDataset
-from .processor_mantis import check_state_size
-from .temporal_ensemble import AdaptiveSchedule, TemporalEnsembler
-from .training_stages import apply_stage, get_stage, optimizer_param_groups
+from lerobot_mantis.checkpoint.files import check_checkpoint
+from lerobot_mantis.checkpoint.model_card import mantis_model_card, redact_local_paths
+from lerobot_mantis.configuration_mantis import MantisConfig
+from lerobot_mantis.inference.ate import AdaptiveSchedule
+from lerobot_mantis.inference.conditioning import relative_spread
+from lerobot_mantis.inference.temporal_ensemble import TemporalEnsembler
+from lerobot_mantis.language.conversations import ConversationDataset
+from lerobot_mantis.model.action_head import DiTActionHead
+from lerobot_mantis.model.backbone import BackboneOutput, MantisBackbone
+from lerobot_mantis.model.dvf_head import DVFHead
+from lerobot_mantis.model.image_prep import processor_frames, resize_center_crop
+from lerobot_mantis.processor_mantis import check_state_size
+from lerobot_mantis.training.stages import apply_stage, get_stage, optimizer_param_groups
 
 ACTION_IS_PAD = f"{ACTION}_is_pad"
 # Float rounding in image augmentations may step just outside [0, 1]; 0-255 frames are far outside.
@@ -147,7 +147,7 @@ class MantisPolicy(PreTrainedPolicy):
 
     def get_optim_params(self) -> list[dict]:
         """The stage's trainable parameters as AdamW param groups; the token embedding has its own group, in which
-        frozen rows get neither gradient nor weight decay (see training_stages.py)."""
+        frozen rows get neither gradient nor weight decay (see training/stages.py)."""
         return optimizer_param_groups(self, self._row_freeze, self.config.optimizer_weight_decay)
 
     def reset(self) -> None:
@@ -263,12 +263,7 @@ class MantisPolicy(PreTrainedPolicy):
                     "space or start a new policy on this one."
                 )
 
-    def _resize(self, images: Tensor, size: int) -> Tensor:
-        """Resize the short side to `size` and center-crop a square, as the official pipeline does."""
-        images = TF.resize(images, [size], antialias=True)
-        return TF.center_crop(images, [size, size])
-
-    def _camera_inputs(self, batch: dict) -> tuple[Tensor, Tensor | None]:
+    def camera_inputs(self, batch: dict) -> tuple[Tensor, Tensor | None]:
         """Current-frame primary and wrist images at the backbone's input resolutions."""
         primary_key, wrist_key = self.config.camera_keys
         primary = batch[primary_key]
@@ -276,8 +271,8 @@ class MantisPolicy(PreTrainedPolicy):
         if primary.ndim == 5:  # (B, T, C, H, W) in training: frame 0 is the current one
             primary = primary[:, 0]
             wrist = wrist[:, 0] if wrist is not None else None
-        primary = self._resize(primary, self.config.primary_image_size)
-        wrist = self._resize(wrist, self.config.wrist_image_size) if wrist is not None else None
+        primary = resize_center_crop(primary, self.config.primary_image_size)
+        wrist = resize_center_crop(wrist, self.config.wrist_image_size) if wrist is not None else None
         if self.training and self.config.camera_dropout > 0:
             primary = self._blank(primary)
             wrist = self._blank(wrist) if wrist is not None else None
@@ -290,7 +285,7 @@ class MantisPolicy(PreTrainedPolicy):
     def encode(self, batch: dict, gap: int | list[int] | None = None, **backbone_kwargs) -> BackboneOutput:
         """Run the backbone on a normalised batch's current frame and instruction: visual tokens, [GAP]/[LAT]/[ACT]
         states and, when configured, the instruction states (what the conditioning benchmarks inspect)."""
-        primary, wrist = self._camera_inputs(batch)
+        primary, wrist = self.camera_inputs(batch)
         tasks = batch["task"]
         tasks = [tasks] * primary.shape[0] if isinstance(tasks, str) else list(tasks)
         inputs = self.backbone.pack(primary, wrist, tasks, gap=self.config.gap if gap is None else gap)
@@ -409,9 +404,9 @@ class MantisPolicy(PreTrainedPolicy):
     def predict_action_chunk(self, batch: dict, generator: torch.Generator | None = None) -> Tensor:
         """(B, chunk_size, action_dim) normalised actions; runs only the backbone and the action head."""
         self._validate_batch(batch, training=False)
-        return self._query(batch, generator)[0]
+        return self.query(batch, generator)[0]
 
-    def _query(
+    def query(
         self,
         batch: dict,
         generator: torch.Generator | None = None,
@@ -425,24 +420,23 @@ class MantisPolicy(PreTrainedPolicy):
         encoded = self.encode(batch, text_to_image_attention=attention)
         self.record_predicted_latents(encoded, envs)
         chunk = self.action_head.sample(
-            encoded.action_states.float(), generator=generator, **self.action_head_inputs(batch, encoded)
+            encoded.action_states.float(),
+            generator=generator,
+            guidance_scale=self.config.action_guidance_scale,
+            **self.action_head_inputs(batch, encoded),
         )
         return chunk, encoded.text_to_image_attention
 
-    def _token_frames(self, batch: dict) -> tuple[Tensor, tuple[int, int]]:
+    def token_frames(self, batch: dict) -> tuple[Tensor, tuple[int, int]]:
         """The (inference) primary images resized exactly as the backbone's image processor does, and their token
         grid."""
-        primary = self._resize(batch[self.config.camera_keys[0]], self.config.primary_image_size)
+        primary = resize_center_crop(batch[self.config.camera_keys[0]], self.config.primary_image_size)
         (height, width), grid = self.backbone.image_layout(*primary.shape[-2:])
-        if (height, width) != tuple(primary.shape[-2:]):
-            primary = TF.resize(
-                primary, [height, width], interpolation=InterpolationMode.BICUBIC, antialias=True
-            )
-        return primary, grid
+        return processor_frames(primary, height, width), grid
 
     @torch.no_grad()
     def select_action(self, batch: dict, generator: torch.Generator | None = None) -> Tensor:
-        """Next (B, action_dim) action, querying the model as `inference_mode` says (see temporal_ensemble.py).
+        """Next (B, action_dim) action, querying the model as `inference_mode` says (see inference/).
 
         In "temporal_ensemble" every env queries every step. In "adaptive" each env follows its own schedule and
         only the envs that are due are run through the model (a sub-batch), so each env's count is its own.
@@ -454,23 +448,26 @@ class MantisPolicy(PreTrainedPolicy):
         if mode == "chunk":
             queried = not self._action_queue
             if queried:
-                chunk = self._query(batch, generator)[0][:, : self.config.n_action_steps]
+                chunk = self.query(batch, generator)[0][:, : self.config.n_action_steps]
                 self._action_queue.extend(chunk.transpose(0, 1))
             action = self._action_queue.popleft().float()
             self._count_queries(torch.full((action.shape[0],), queried))
             return action
         if mode == "adaptive":
-            # Resized once here: the motion test and the backbone both take it (`_resize` of a resized frame is a
-            # no-op).
+            # Resized once here: the motion test and the backbone both take it (`resize_center_crop` of a resized
+            # frame is a no-op).
             primary_key = self.config.camera_keys[0]
-            batch = {**batch, primary_key: self._resize(batch[primary_key], self.config.primary_image_size)}
-            frames, grid = self._token_frames(batch)
+            batch = {
+                **batch,
+                primary_key: resize_center_crop(batch[primary_key], self.config.primary_image_size),
+            }
+            frames, grid = self.token_frames(batch)
             due = self.ate_schedule.due(frames, grid)
         else:
             primary = batch[self.config.camera_keys[0]]
             due = torch.ones(primary.shape[0], dtype=torch.bool, device=primary.device)
         if due.any():
-            chunk, attention = self._query(
+            chunk, attention = self.query(
                 _select_envs(batch, due), generator, attention=mode == "adaptive", envs=due
             )
             self._ensembler.add(chunk, due)
@@ -545,7 +542,7 @@ class MantisPolicy(PreTrainedPolicy):
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
-        """LeRobot's weight loading, after checking the checkpoint folder (see checkpoint.py)."""
+        """LeRobot's weight loading, after checking the checkpoint folder (see checkpoint/files.py)."""
         check_checkpoint(Path(model_file), model.config)
         return super()._load_as_safetensor(model, model_file, map_location, strict)
 

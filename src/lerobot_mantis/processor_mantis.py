@@ -26,7 +26,7 @@ from lerobot.processor import (
 )
 from lerobot.utils.constants import OBS_STATE
 
-from .configuration_mantis import MantisConfig
+from lerobot_mantis.configuration_mantis import MantisConfig
 
 
 def make_mantis_pre_post_processors(

@@ -11,7 +11,6 @@ the scene they lay out, and their ``agent_pos`` is the Fetch ``observation`` vec
 destination in a fixed order): the desired goal would give away the instructed destination.
 """
 
-import functools
 import os
 from dataclasses import dataclass
 
@@ -43,6 +42,16 @@ STATE_DIMS = {
     "FetchPickPlaceZones-v0": 10 + 3 * 15 + 2 * 3,
 }
 SUPPORTED_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchPickAndPlace-v4")  # the single-object tasks
+# `--env.type=fetch` envs as LeRobot's `EnvConfig.create_envs` makes them: gym.make("lerobot_mantis/<task>") is
+# `make_fetch_env(task, ...)`, without gymnasium's own wrappers around it.
+PIXEL_ENV_NAMESPACE = "lerobot_mantis"
+for _task in SUPPORTED_TASKS + MULTI_OBJECT_TASKS:
+    gym.register(
+        f"{PIXEL_ENV_NAMESPACE}/{_task}",
+        entry_point="lerobot_mantis.envs.fetch:make_fetch_env",
+        kwargs={"task": _task},
+        order_enforce=False,
+    )
 # Closer than gymnasium-robotics' default view, so that the 5 cm block stays visible at 128 px, while still
 # framing the whole object and goal range (targets up to 45 cm in the air included).
 FRONT_CAMERA_CONFIG = {
@@ -51,6 +60,25 @@ FRONT_CAMERA_CONFIG = {
     "elevation": -40.0,
     "lookat": np.array([1.3, 0.75, 0.55]),
 }
+
+
+def camera_axes(camera: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Eye position, forward and image-right unit vectors of MuJoCo free camera `camera` (as mjv_updateCamera)."""
+    azimuth, elevation = np.deg2rad(camera["azimuth"]), np.deg2rad(camera["elevation"])
+    forward = np.array(
+        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
+    )
+    right = np.array([np.sin(azimuth), -np.cos(azimuth), 0.0])  # forward x world up, normalised
+    return np.asarray(camera["lookat"]) - camera["distance"] * forward, forward, right
+
+
+def image_x(points: np.ndarray, camera: dict) -> np.ndarray:
+    """Horizontal image coordinate of world `points` (N, 3) in free camera `camera` (tan units, + right)."""
+    eye, forward, right = camera_axes(camera)
+    offset = np.asarray(points) - eye
+    return offset @ right / (offset @ forward)
+
+
 # The model's own `gripper_camera_rgb` sits 3.5 cm below the fingertips and ends up under the table top while
 # grasping. Instead the wrist view is a camera 10 cm behind and 8 cm above the grip point, looking down past
 # the fingers. Fetch never rotates its gripper, so following the grip point is a rigid wrist mount.
@@ -238,15 +266,12 @@ class FetchEnv(EnvConfig):
             "instruction_set": self.instruction_set,
         }
 
-    def create_envs(
-        self, n_envs: int, use_async_envs: bool = False
-    ) -> dict[str, dict[int, gym.vector.VectorEnv]]:
-        """`{"fetch": {0: VectorEnv}}` of `n_envs` copies; async workers use forkserver like LeRobot's own envs."""
-        env_fn = functools.partial(make_fetch_env, self.task, **self.gym_kwargs)
-        # As in EnvConfig.create_envs: the last step's info (is_success) arrives in info["final_info"].
-        autoreset = {"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}
-        if use_async_envs and n_envs > 1:
-            vector_env = gym.vector.AsyncVectorEnv([env_fn] * n_envs, context="forkserver", **autoreset)
-        else:
-            vector_env = gym.vector.SyncVectorEnv([env_fn] * n_envs, **autoreset)
-        return {self.type: {0: vector_env}}
+    @property
+    def package_name(self) -> str:
+        """What LeRobot's `create_envs` imports when `gym_id` is not registered yet (importing registers it)."""
+        return "lerobot_mantis.envs"
+
+    @property
+    def gym_id(self) -> str:
+        """The pixel env's gymnasium id (`make_fetch_env` of the task), made by LeRobot's `create_envs`."""
+        return f"{PIXEL_ENV_NAMESPACE}/{self.task}"

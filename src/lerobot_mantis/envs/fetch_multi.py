@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium_robotics.envs.fetch.fetch_env import MujocoFetchEnv
 from gymnasium_robotics.utils import rotations
 
-from lerobot_mantis.envs.fetch import FRONT_CAMERA_CONFIG
+from lerobot_mantis.envs.fetch import FRONT_CAMERA_CONFIG, camera_axes, image_x
 from lerobot_mantis.envs.instructions import (
     MULTI_OBJECT_INSTRUCTIONS,
     OBJECT_COLOURS,
@@ -76,23 +76,6 @@ def destination_positions(agent_pos: np.ndarray) -> np.ndarray:
     start = STATE_GRIPPER_SIZE + len(OBJECT_COLOURS) * STATE_BLOCK_SIZE
     destinations = agent_pos[..., start:]
     return destinations.reshape(*agent_pos.shape[:-1], destinations.shape[-1] // 3, 3)
-
-
-def camera_axes(camera: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Eye position, forward and image-right unit vectors of MuJoCo free camera `camera` (as mjv_updateCamera)."""
-    azimuth, elevation = np.deg2rad(camera["azimuth"]), np.deg2rad(camera["elevation"])
-    forward = np.array(
-        [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
-    )
-    right = np.array([np.sin(azimuth), -np.cos(azimuth), 0.0])  # forward x world up, normalised
-    return np.asarray(camera["lookat"]) - camera["distance"] * forward, forward, right
-
-
-def image_x(points: np.ndarray, camera: dict) -> np.ndarray:
-    """Horizontal image coordinate of world `points` (N, 3) in free camera `camera` (tan units, + right)."""
-    eye, forward, right = camera_axes(camera)
-    offset = np.asarray(points) - eye
-    return offset @ right / (offset @ forward)
 
 
 def _ranks(values: np.ndarray) -> np.ndarray:

@@ -41,10 +41,11 @@ from lerobot.utils.constants import ACTION
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
-from .backbone import MetaQueryTokens
-from .configuration_mantis import MantisConfig
-from .paper_configs import meta_policy, paper_part_configs
-from .processor_mantis import make_mantis_pre_post_processors
+from lerobot_mantis.configuration_mantis import MantisConfig
+from lerobot_mantis.model.backbone import MetaQueryTokens
+from lerobot_mantis.model.paper_parts import paper_part_configs
+from lerobot_mantis.processor_mantis import make_mantis_pre_post_processors
+from lerobot_mantis.tools.meta_policy import meta_policy
 
 BACKBONE = "model.mllm_backbone."
 DIT = "model.policy_head.net."

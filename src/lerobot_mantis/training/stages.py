@@ -33,8 +33,8 @@ from lerobot.optim.optimizers import AdamWConfig, OptimizerConfig, OptimizerPara
 from torch import Tensor, nn
 
 if TYPE_CHECKING:
-    from .backbone import MantisBackbone
-    from .modeling_mantis import MantisPolicy
+    from lerobot_mantis.model.backbone import MantisBackbone
+    from lerobot_mantis.modeling_mantis import MantisPolicy
 
 TEXT, LATENT, GAP, ACTION_ROWS = "text", "latent", "gap", "action"
 # Param-group keys read by the step pre-hook: the [start, stop) row ranges to decay and their weight decay.

@@ -26,18 +26,12 @@ import tempfile
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 from PIL import Image
 from tqdm import tqdm
 
-from lerobot_mantis.envs.fetch import FRONT_CAMERA_CONFIG, HIDDEN_GEOM_GROUP, make_fetch_env
-from lerobot_mantis.language_data import ConversationDataset, with_answer
-
-if TYPE_CHECKING:
-    from lerobot_mantis.backbone import MantisBackbone
+from lerobot_mantis.envs.fetch import FRONT_CAMERA_CONFIG, HIDDEN_GEOM_GROUP, image_x, make_fetch_env
 
 NAME = "scene_qa"
 TASKS = (
@@ -107,23 +101,12 @@ class _SceneCamera:
         self.camera = mujoco.MjvCamera()
         for name, value in FRONT_CAMERA_CONFIG.items():
             setattr(self.camera, name, value)
-        azimuth, elevation = (
-            np.deg2rad(FRONT_CAMERA_CONFIG["azimuth"]),
-            np.deg2rad(FRONT_CAMERA_CONFIG["elevation"]),
-        )
-        self.forward = np.array(
-            [np.cos(elevation) * np.cos(azimuth), np.cos(elevation) * np.sin(azimuth), np.sin(elevation)]
-        )
-        self.position = FRONT_CAMERA_CONFIG["lookat"] - FRONT_CAMERA_CONFIG["distance"] * self.forward
-        right = np.cross(self.forward, [0.0, 0.0, 1.0])
-        self.right = right / np.linalg.norm(right)
         self.focal = size / 2 / np.tan(np.deg2rad(model.vis.global_.fovy) / 2)
         self.geom_type, self.site_type = int(mujoco.mjtObj.mjOBJ_GEOM), int(mujoco.mjtObj.mjOBJ_SITE)
 
     def u(self, point: np.ndarray) -> float:
         """Horizontal pixel coordinate of a world point (pinhole model of MuJoCo's free camera)."""
-        offset = point - self.position
-        return self.size / 2 + self.focal * (offset @ self.right) / (offset @ self.forward)
+        return self.size / 2 + self.focal * float(image_x(point[None], FRONT_CAMERA_CONFIG)[0])
 
     def pixels(self, data, geom_id: int, site_id: int) -> tuple[int, int]:
         """Front-frame pixels showing the geom and the site."""
@@ -228,25 +211,6 @@ def generate_scene_qa(
         "items": len(items),
         "answers": dict(sorted(answers.items())),
     }
-
-
-@torch.no_grad()
-def choice_accuracy(backbone: "MantisBackbone", dataset: ConversationDataset) -> dict[str, float]:
-    """Exact-match accuracy per question kind and overall; the model's answer is the candidate in the item's
-    "choices" to which it gives the highest log-likelihood (summed over the answer's tokens)."""
-    correct, total = Counter(), Counter()
-    for index in range(len(dataset)):
-        conversation = dataset[index]
-        choices = conversation.meta["choices"]
-        scores = backbone.answer_log_likelihood([with_answer(conversation, c) for c in choices])
-        truth = conversation.messages[-1]["content"]
-        kind = conversation.meta.get("kind", "all")
-        hit = choices[int(scores.argmax())] == truth
-        correct[kind] += hit
-        total[kind] += 1
-    accuracy = {kind: correct[kind] / total[kind] for kind in sorted(total)}
-    accuracy["overall"] = sum(correct.values()) / sum(total.values())
-    return accuracy
 
 
 def _parse_args(argv: list[str] | None) -> argparse.Namespace:

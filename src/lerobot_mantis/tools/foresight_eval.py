@@ -27,9 +27,9 @@ import torch.nn.functional as F
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from PIL import Image, ImageDraw
 from torch import Tensor
-from torchvision.transforms.v2 import functional as TF  # noqa: N812
 
-from .modeling_mantis import MantisPolicy
+from lerobot_mantis.model.image_prep import resize_center_crop
+from lerobot_mantis.modeling_mantis import MantisPolicy
 
 # Any id works for a complete local dataset folder: nothing is fetched.
 LOCAL_REPO_ID = "local/foresight"
@@ -63,11 +63,6 @@ def ssim(
     cov = blur(x * y) - mu_x * mu_y
     index = ((2 * mu_x * mu_y + c1) * (2 * cov + c2)) / ((mu_x**2 + mu_y**2 + c1) * (var_x + var_y + c2))
     return index.flatten(1).mean(1)
-
-
-def resize_center_crop(images: Tensor, size: int) -> Tensor:
-    """Resize the short side and center-crop, as the DVF target is prepared."""
-    return TF.center_crop(TF.resize(images, [size], antialias=True), [size, size])
 
 
 def foresight_batch(

@@ -31,6 +31,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 from tqdm import tqdm
 
+from lerobot_mantis.envs.experts import make_expert
 from lerobot_mantis.envs.fetch import (
     MULTI_OBJECT_TASKS,
     FetchEnv,
@@ -39,7 +40,6 @@ from lerobot_mantis.envs.fetch import (
     make_fetch_env,
 )
 from lerobot_mantis.envs.instructions import ALL_INSTRUCTION_SETS, check_instruction_set
-from lerobot_mantis.experts import make_expert
 
 IMAGE_WRITER_THREADS = 2  # PNG encoding off the simulation thread
 

@@ -1,6 +1,6 @@
 """Record Meta-World v3 demonstrations of metaworld's scripted policies, exactly as `--env.type=metaworld` sees them.
 
-    python -m lerobot_mantis.metaworld_record --task drawer-open-v3 --episodes 50 --root data/mw_drawer_open
+    python -m lerobot_mantis.datagen.metaworld_record --task drawer-open-v3 --episodes 50 --root data/mw_drawer_open
 
 Frames come from LeRobot's own `lerobot.envs.metaworld.MetaworldEnv` (``obs_type=pixels_agent_pos``, what the
 ``metaworld`` EnvConfig builds), so camera, image and state are the ones ``lerobot-eval --env.type=metaworld``
@@ -27,28 +27,18 @@ from lerobot.envs.configs import MetaworldEnv as MetaworldEnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGE, OBS_STATE
 from tqdm import tqdm
 
-from lerobot_mantis.envs.fetch import use_headless_gl
-from lerobot_mantis.record import (
+from lerobot_mantis.datagen.record import (
     RecordingError,
     add_frame,
     dataset_features,
     report_recording,
     staged_dataset,
 )
+from lerobot_mantis.envs.fetch import use_headless_gl
 
 MAX_EPISODE_STEPS = (
     500  # lerobot.envs.metaworld.MetaworldEnv._max_episode_steps, the step limit of lerobot-eval
 )
-# The benchmark's 5-task subset, one or two per LeRobot difficulty group (lerobot/envs/metaworld_config.json). Each
-# goal is a visible object (drawer, button, hole, peg, shelf), not an invisible goal site, so the image and the
-# instruction determine the task.
-BENCHMARK_TASKS = {
-    "drawer-open-v3": "easy",
-    "button-press-v3": "easy",
-    "sweep-into-v3": "medium",
-    "assembly-v3": "hard",
-    "shelf-place-v3": "very_hard",
-}
 
 
 def metaworld_env_config(task: str) -> MetaworldEnvConfig:
@@ -155,7 +145,7 @@ def record_metaworld_dataset(
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Console entry point (`python -m lerobot_mantis.metaworld_record`)."""
+    """Console entry point (`python -m lerobot_mantis.datagen.metaworld_record`)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--task", default="drawer-open-v3", help="Meta-World v3 task (default: %(default)s)")
     parser.add_argument("--episodes", type=int, required=True, help="scripted episodes to run")

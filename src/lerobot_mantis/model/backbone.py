@@ -7,13 +7,16 @@ The backbone is causal, so [LAT] sees the gap, images and text but never [ACT]. 
 the original embedding rows in the official order (LAT block, GAP block, ACT block), so released checkpoints map 1:1.
 """
 
+from __future__ import annotations
+
 import json
-import os
 from contextlib import nullcontext
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
+from huggingface_hub import constants
 from torch import Tensor, nn
 from transformers import (
     AutoProcessor,
@@ -25,9 +28,11 @@ from transformers import (
 from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import rotate_half
 from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
 
-from .configuration_mantis import MantisConfig
-from .language_data import IGNORE_INDEX, Conversation, assistant_labels
-from .offline_processor import build_offline_processor
+from lerobot_mantis.language.conversations import IGNORE_INDEX, Conversation, assistant_labels
+from lerobot_mantis.model.offline_processor import build_offline_processor
+
+if TYPE_CHECKING:
+    from lerobot_mantis.configuration_mantis import MantisConfig
 
 SYSTEM_PROMPT = "You will be provided with an image observation and a corresponding instruction."
 OFFLINE_HINT = (
@@ -136,7 +141,7 @@ class _TextToImageAttention:
         self.tables: tuple[Tensor, Tensor] | None = None
         self.handles = []
 
-    def __enter__(self) -> "_TextToImageAttention":
+    def __enter__(self) -> _TextToImageAttention:
         self.handles = [self.rotary.register_forward_hook(self._keep_tables)]
         for module in self.modules:
             self.handles += [
@@ -191,8 +196,7 @@ class _TextToImageAttention:
 
 
 def _offline_error(what: str, name: str, err: Exception) -> OSError:
-    offline = os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false")
-    reason = "HF_HUB_OFFLINE is set" if offline else "it could not be downloaded"
+    reason = "HF_HUB_OFFLINE is set" if constants.is_offline_mode() else "it could not be downloaded"
     return OSError(
         f"Could not load the {what} '{name}': {reason} and it is not in the local cache ({err}). "
         f"{OFFLINE_HINT}"
@@ -411,7 +415,7 @@ class MantisBackbone(nn.Module):
         log_probs = logits.log_softmax(-1).gather(-1, labels.clamp(min=0).unsqueeze(-1)).squeeze(-1)
         return (log_probs * supervised).sum(1)
 
-    def _attention_modules(self) -> list[nn.Module]:
+    def attention_modules(self) -> list[nn.Module]:
         """The decoder layers' attention modules that ATE averages (`ate_attention_layers`, None = all)."""
         layers = self.vlm.model.language_model.layers
         chosen = self.config.ate_attention_layers
@@ -459,7 +463,7 @@ class MantisBackbone(nn.Module):
         text, primary = self._text_and_primary(input_ids) if needs_text else (None, None)
         probe = (
             _TextToImageAttention(
-                self._attention_modules(),
+                self.attention_modules(),
                 model.language_model.rotary_emb,
                 text,
                 primary,

@@ -21,6 +21,7 @@ conversation with every robot sample.
 """
 
 import json
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -190,3 +191,22 @@ def assistant_labels(input_ids: Tensor, header: list[int], end_id: int, newline_
         labels[start : end + 1] = input_ids[start : end + 1]
         position = _find(ids, header, end + 1)
     return labels
+
+
+@torch.no_grad()
+def choice_accuracy(backbone, dataset: ConversationDataset) -> dict[str, float]:
+    """Exact-match accuracy of a `MantisBackbone` per question kind and overall; the model's answer is the candidate in the item's
+    "choices" to which it gives the highest log-likelihood (summed over the answer's tokens)."""
+    correct, total = Counter(), Counter()
+    for index in range(len(dataset)):
+        conversation = dataset[index]
+        choices = conversation.meta["choices"]
+        scores = backbone.answer_log_likelihood([with_answer(conversation, c) for c in choices])
+        truth = conversation.messages[-1]["content"]
+        kind = conversation.meta.get("kind", "all")
+        hit = choices[int(scores.argmax())] == truth
+        correct[kind] += hit
+        total[kind] += 1
+    accuracy = {kind: correct[kind] / total[kind] for kind in sorted(total)}
+    accuracy["overall"] = sum(correct.values()) / sum(total.values())
+    return accuracy

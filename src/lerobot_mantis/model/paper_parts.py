@@ -5,13 +5,15 @@ the policy is built from configs alone, on any device including ``meta``, and on
 Sana's transformer config is ``dvf_head.SANA_600M_512PX_CONFIG``.
 """
 
-import copy
+from __future__ import annotations
 
-import torch
+from typing import TYPE_CHECKING
 
-from .backbone import MetaQueryTokens
-from .configuration_mantis import MantisConfig
-from .dvf_head import SANA_600M_512PX_CONFIG
+from lerobot_mantis.model.backbone import MetaQueryTokens
+from lerobot_mantis.model.dvf_head import SANA_600M_512PX_CONFIG
+
+if TYPE_CHECKING:
+    from lerobot_mantis.configuration_mantis import MantisConfig
 
 # Rows of Qwen2.5-VL-3B's embedding matrix before the Mantis tokens are appended.
 QWEN2_5_VL_BASE_VOCAB_SIZE = 151936
@@ -115,17 +117,3 @@ def paper_part_configs(config: MantisConfig) -> dict:
         "sana_config": dict(SANA_600M_512PX_CONFIG),
         "vae_config": dict(DC_AE_F32C32_SANA_CONFIG),
     }
-
-
-def meta_policy(config: MantisConfig):
-    """The policy of ``config`` built on the meta device: its modules, keys and shapes, no weights and no download.
-
-    The part configs must be set (as in every saved checkpoint); the offline tokenizer stands in for Qwen's
-    processor, which holds no parameters and gives the same embedding rows.
-    """
-    from .modeling_mantis import MantisPolicy
-
-    config = copy.deepcopy(config)
-    config.processor_name = None
-    with torch.device("meta"):
-        return MantisPolicy(config)

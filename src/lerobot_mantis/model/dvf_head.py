@@ -18,32 +18,19 @@ from an outer autocast of the caller. The loss itself is reduced in float32.
 
 from __future__ import annotations
 
-import os
-from typing import NamedTuple
-
 import torch
-import torch.nn.functional as F
 from diffusers import (
     AutoencoderDC,
     DPMSolverMultistepScheduler,
     FlowMatchEulerDiscreteScheduler,
     SanaTransformer2DModel,
 )
+from diffusers.utils.torch_utils import randn_tensor
+from huggingface_hub import constants
 from torch import nn
 
-from lerobot_mantis.connector import Connector
-
-
-class HubSource(NamedTuple):
-    """A diffusers model stored as ``subfolder`` of a hub repo (or of a local folder with the same layout)."""
-
-    repo_id: str
-    subfolder: str
-
-
-SANA_REPO_ID = "Efficient-Large-Model/Sana_600M_512px_diffusers"
-paper_sana_source = HubSource(SANA_REPO_ID, "transformer")
-paper_vae_source = HubSource(SANA_REPO_ID, "vae")
+from lerobot_mantis.model.connector import Connector
+from lerobot_mantis.model.image_prep import resize_center_crop
 
 # Public config of Sana_600M_512px_diffusers/transformer (591.7 M parameters).
 SANA_600M_512PX_CONFIG: dict = {
@@ -79,46 +66,6 @@ SANA_SAMPLE_SCHEDULER_CONFIG: dict = {
 }
 
 
-def tiny_sana_config(caption_channels: int) -> dict:
-    """Random-init Sana for tests and CPU presets: 4 layers, width 256 (8 x 32 heads), 32 latent channels (~4.8 M)."""
-    return {
-        "in_channels": 32,
-        "out_channels": 32,
-        "num_attention_heads": 8,
-        "attention_head_dim": 32,
-        "num_layers": 4,
-        "num_cross_attention_heads": 8,
-        "cross_attention_head_dim": 32,
-        "cross_attention_dim": 256,
-        "caption_channels": caption_channels,
-        "mlp_ratio": 2.5,
-        "sample_size": 8,
-        "patch_size": 1,
-    }
-
-
-def tiny_vae_config() -> dict:
-    """Random-init DC-AE, f8 with 32 latent channels (0.33 M); a 64x64 target gives a 32x8x8 latent.
-
-    The first stage has no layers, so the stem downsamples straight from RGB and no convolution runs at full
-    resolution: batch 8 encodes in ~4 ms at 64x64 and ~11 ms at 128x128 on an idle 2-core CPU.
-    """
-    return {
-        "in_channels": 3,
-        "latent_channels": 32,
-        "encoder_block_types": "ResBlock",
-        "decoder_block_types": "ResBlock",
-        "encoder_block_out_channels": (16, 16, 32, 64),
-        "decoder_block_out_channels": (16, 16, 32, 64),
-        "encoder_layers_per_block": (0, 1, 1, 1),
-        "decoder_layers_per_block": (0, 1, 1, 1),
-        "encoder_qkv_multiscales": ((), (), (), ()),
-        "decoder_qkv_multiscales": ((), (), (), ()),
-        # Brings the random encoder's latents to roughly unit std (measured on uniform-noise images).
-        "scaling_factor": 0.6,
-    }
-
-
 def _build(model_cls, config: dict | None, pretrained: str | None, subfolder: str):
     """Random init from ``config`` or ``from_pretrained(pretrained, subfolder=...)``, with an offline-aware error."""
     if (config is None) == (pretrained is None):
@@ -130,31 +77,15 @@ def _build(model_cls, config: dict | None, pretrained: str | None, subfolder: st
     try:
         return model_cls.from_pretrained(pretrained, subfolder=subfolder)
     except OSError as err:  # also the hub's LocalEntryNotFoundError, an OSError subclass
-        offline = os.environ.get("HF_HUB_OFFLINE", "0") not in ("0", "", "false", "False")
+        offline = constants.is_offline_mode()
         raise OSError(
             f"Could not load {model_cls.__name__} from {pretrained!r} (subfolder {subfolder!r})"
             f"{' with HF_HUB_OFFLINE set' if offline else ''}: {err}\n"
-            "Only the tiny preset (random init from tiny_sana_config() / tiny_vae_config()) runs offline. "
+            "Only the tiny preset (sana_config / vae_config built in code, configs/policy/mantis_tiny.json) runs "
+            "offline. "
             f"For the paper preset, download the weights first (e.g. `hf download {pretrained}`) "
             "or pass a local folder with the diffusers layout."
         ) from err
-
-
-def _resize_center_crop(images: torch.Tensor, size: int) -> torch.Tensor:
-    """torchvision-style Resize(size) (shorter side) + CenterCrop(size) on a (B, C, H, W) float batch."""
-    h, w = images.shape[-2:]
-    if min(h, w) != size:
-        nh, nw = (size, int(size * w / h)) if h <= w else (int(size * h / w), size)
-        images = F.interpolate(images, size=(nh, nw), mode="bilinear", antialias=True, align_corners=False)
-        h, w = nh, nw
-    top, left = int(round((h - size) / 2.0)), int(round((w - size) / 2.0))
-    return images[..., top : top + size, left : left + size]
-
-
-def _draw(fn, shape, generator: torch.Generator | None, device: torch.device) -> torch.Tensor:
-    """Random draw on the generator's device (so a CPU generator also drives GPU runs), moved to ``device``."""
-    source = generator.device if generator is not None else device
-    return fn(shape, generator=generator, device=source).to(device)
 
 
 class DVFHead(nn.Module):
@@ -181,11 +112,9 @@ class DVFHead(nn.Module):
         self.use_current_frame = use_current_frame
 
         self.transformer: SanaTransformer2DModel = _build(
-            SanaTransformer2DModel, sana_config, sana_pretrained, paper_sana_source.subfolder
+            SanaTransformer2DModel, sana_config, sana_pretrained, "transformer"
         )
-        self.vae: AutoencoderDC = _build(
-            AutoencoderDC, vae_config, vae_pretrained, paper_vae_source.subfolder
-        )
+        self.vae: AutoencoderDC = _build(AutoencoderDC, vae_config, vae_pretrained, "vae")
         self.vae.eval().requires_grad_(False)
 
         sana, vae = self.transformer.config, self.vae.config
@@ -227,7 +156,7 @@ class DVFHead(nn.Module):
     @torch.no_grad()
     def encode_target(self, images: torch.Tensor) -> torch.Tensor:
         """Frozen DC-AE latents (B, C, h, w), float32, of target frames (B, 3, H, W) in [0, 1]."""
-        x = _resize_center_crop(images.float(), self.image_size) * 2.0 - 1.0
+        x = resize_center_crop(images.float(), self.image_size) * 2.0 - 1.0
         latents = self.vae.encode(x.to(self.vae.dtype)).latent.float()
         shift = getattr(self.vae.config, "shift_factor", None) or 0.0
         return (latents - shift) * self.vae.config.scaling_factor
@@ -278,8 +207,9 @@ class DVFHead(nn.Module):
             z = torch.where(valid[:, None, None, None], z, torch.zeros_like(z))
 
         n = self.noise_scheduler.config.num_train_timesteps
-        u = _draw(torch.rand, (b,), generator, device)
-        noise = _draw(torch.randn, z.shape, generator, device)
+        source = generator.device if generator is not None else device  # a CPU generator also drives GPU runs
+        u = torch.rand((b,), generator=generator, device=source).to(device)
+        noise = randn_tensor(z.shape, generator=generator, device=device)
         index = (u * n).long().clamp_(max=n - 1)
         timestep = self.noise_scheduler.timesteps.to(device)[index]
         sigma = self.noise_scheduler.sigmas.to(device)[index].view(b, 1, 1, 1)
@@ -298,35 +228,19 @@ class DVFHead(nn.Module):
         visual_tokens: torch.Tensor | None,
         query_states: torch.Tensor,
         num_inference_steps: int = 30,
-        guidance_scale: float = 1.0,
         generator: torch.Generator | None = None,
-        negative_query_states: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Sample future-frame latents (B, C, latent_size, latent_size) with Sana's DPM-Solver++ (flow, shift 3).
 
-        CFG is off by default. The official unconditional branch re-runs the backbone with an empty caption
-        (same images and GAP tokens), but captions are never dropped during training, so that branch is out of
-        distribution. To reproduce the official guidance_scale 3.0 anyway, pass the query states of the
-        empty-caption backbone run as ``negative_query_states``.
+        No classifier-free guidance: the official unconditional branch re-runs the backbone with an empty caption,
+        but captions are never dropped in training, so that branch is out of distribution.
         """
         cond = self.condition(visual_tokens, query_states)
-        use_cfg = guidance_scale > 1.0
-        if use_cfg:
-            if negative_query_states is None:
-                raise ValueError(
-                    "guidance_scale > 1 needs negative_query_states (the empty-caption backbone run)"
-                )
-            cond = torch.cat([self.condition(visual_tokens, negative_query_states), cond])
-
         scheduler = DPMSolverMultistepScheduler.from_config(SANA_SAMPLE_SCHEDULER_CONFIG)
         scheduler.set_timesteps(num_inference_steps, device=cond.device)
         shape = (query_states.shape[0], self.latent_channels, self.latent_size, self.latent_size)
-        latents = _draw(torch.randn, shape, generator, cond.device) * scheduler.init_noise_sigma
+        latents = randn_tensor(shape, generator=generator, device=cond.device) * scheduler.init_noise_sigma
         for t in scheduler.timesteps:
-            x = torch.cat([latents, latents]) if use_cfg else latents
-            velocity = self._velocity(x, t.expand(x.shape[0]), cond).float()
-            if use_cfg:
-                uncond, text = velocity.chunk(2)
-                velocity = uncond + guidance_scale * (text - uncond)
+            velocity = self._velocity(latents, t.expand(latents.shape[0]), cond).float()
             latents = scheduler.step(velocity, t, latents).prev_sample
         return latents

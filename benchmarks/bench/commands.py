@@ -1,0 +1,66 @@
+"""The CLIs the harness runs (`lerobot-train`, `lerobot-eval`, the speed probe): running them, logged, from the
+repository root, and reading what they write."""
+
+import json
+import re
+import statistics
+import sys
+import time
+from pathlib import Path
+
+from lerobot_mantis.tools.training_runs import EVALUATION_ENV, parse_train_log, plot_losses, run_logged
+
+from .plan import REPO
+from .store import read_json
+
+
+def timed_run(
+    command: list[str], log_path: Path, echo: bool, evaluation: bool = False
+) -> tuple[float, float]:
+    """Run one CLI from the repository root, its output in `log_path` (and on the console with `echo`), with
+    EVALUATION_ENV for an `evaluation`; return its wall and CPU seconds. Fails loudly on a non-zero exit."""
+    start = time.perf_counter()
+    cpu = run_logged(command, log_path, cwd=REPO, echo=echo, env=EVALUATION_ENV if evaluation else None)
+    return time.perf_counter() - start, cpu
+
+
+def eval_command(policy: str, bin_dir: Path) -> list[str]:
+    """lerobot-eval, or for Mantis `mantis-eval` (lerobot-eval plus inference counts)."""
+    if policy == "mantis":
+        return [sys.executable, "-m", "lerobot_mantis.tools.mantis_eval"]
+    return [str(bin_dir / "lerobot-eval")]
+
+
+def read_eval(eval_dir: Path) -> dict:
+    """Success and episode count from lerobot-eval's eval_info.json, plus the inference counts if they exist."""
+    overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
+    summary = {
+        "success": overall["pc_success"],
+        "n_episodes": overall["n_episodes"],
+        "avg_sum_reward": overall["avg_sum_reward"],
+        "eval_s": overall["eval_s"],
+    }
+    counts = read_json(eval_dir / "inference_counts.json")
+    if counts is not None:
+        summary["inferences_per_episode"] = counts["overall"]["mean_inferences_per_episode"]
+        summary["inferences_per_step"] = counts["overall"]["inferences_per_step"]
+    return summary
+
+
+def summarize_train_log(log_path: Path) -> dict:
+    """Mean seconds per step (update + data loading), final loss and loss curve from a lerobot-train log."""
+    rows = parse_train_log(log_path)
+    timed = rows[1:] or rows  # the first logged window includes the warm-up
+    params = dict(re.findall(r"num_(learnable|total)_params=(\d+)", log_path.read_text()))
+    return {
+        "params_m": int(params["total"]) / 1e6 if "total" in params else None,
+        "trainable_params_m": int(params["learnable"]) / 1e6 if "learnable" in params else None,
+        "step_s": statistics.mean(r["updt_s"] + r["data_s"] for r in timed) if timed else None,
+        "final_loss": rows[-1]["loss"] if rows else None,
+        "loss_curve": [{"step": r["step"], "loss": r["loss"]} for r in rows],
+    }
+
+
+def loss_plot(log_path: Path, out_path: Path, title: str) -> str | None:
+    """Plot the losses of a lerobot-train log to `out_path`; its path, or None when the log has no loss line."""
+    return str(plot) if (plot := plot_losses(log_path, out_path, title)) else None
