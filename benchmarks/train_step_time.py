@@ -57,6 +57,59 @@ def timed(fn, repeats: int) -> float:
     return statistics.median(samples)
 
 
+def forward_parts(policy: MantisPolicy, batch: dict, steps: int) -> dict[str, float]:
+    """Median ms of each component's forward on its own (no grad)."""
+    with torch.no_grad():
+        encoded = policy.encode(batch)
+        future = batch[FRONT][:, 1]
+        latents = policy.dvf_head.encode_target(future)
+        return {
+            "backbone forward": timed(lambda: policy.encode(batch), steps),
+            "VAE encode (frozen, no_grad)": timed(lambda: policy.dvf_head.encode_target(future), steps),
+            "DVF head loss (connector + Sana)": timed(
+                lambda: policy.dvf_head.loss(encoded.visual_tokens, encoded.foresight_states, latents), steps
+            ),
+            "action head loss (DiT)": timed(
+                lambda: policy.action_head.loss(
+                    encoded.action_states, batch[ACTION], **policy.action_head_inputs(batch, encoded)
+                ),
+                steps,
+            ),
+        }
+
+
+def train_step_ms(policy: MantisPolicy, batch: dict, steps: int) -> float:
+    """Median ms of a whole training step: forward, backward and AdamW."""
+    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
+
+    def train_step():
+        loss, _ = policy.forward(batch)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    return timed(train_step, steps)
+
+
+def select_action_ms(policy: MantisPolicy, batch: dict, steps: int) -> tuple[float, float]:
+    """Median ms of a querying select_action (batch 1), and the mean per step over a whole chunk."""
+    observation = {
+        k: v[:1, 0] if k in (FRONT, WRIST) else v[:1] for k, v in batch.items() if k in (FRONT, WRIST, "task")
+    }
+    horizon = policy.config.n_action_steps
+
+    def query():
+        policy.reset()
+        policy.select_action(observation)
+
+    def one_chunk():
+        policy.reset()
+        for _ in range(horizon):
+            policy.select_action(observation)
+
+    return timed(query, steps), timed(one_chunk, steps) / horizon
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -73,55 +126,12 @@ def main(argv: list[str] | None = None) -> None:
     torch.manual_seed(0)
     policy = build_policy(args.preset, args.front_size, args.wrist_size, action_dim=4)
     batch = make_batch(policy.config, args.batch_size, args.front_size, args.wrist_size, 4)
-    optimizer = torch.optim.AdamW(policy.get_optim_params(), lr=1e-4)
     policy.train()
-
-    with torch.no_grad():
-        encoded = policy.encode(batch)
-        future = batch[FRONT][:, 1]
-        latents = policy.dvf_head.encode_target(future)
-        parts = {
-            "backbone forward": timed(lambda: policy.encode(batch), args.steps),
-            "VAE encode (frozen, no_grad)": timed(lambda: policy.dvf_head.encode_target(future), args.steps),
-            "DVF head loss (connector + Sana)": timed(
-                lambda: policy.dvf_head.loss(encoded.visual_tokens, encoded.foresight_states, latents),
-                args.steps,
-            ),
-            "action head loss (DiT)": timed(
-                lambda: policy.action_head.loss(
-                    encoded.action_states, batch[ACTION], **policy.action_head_inputs(batch, encoded)
-                ),
-                args.steps,
-            ),
-        }
-
-    def train_step():
-        loss, _ = policy.forward(batch)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-
-    step_ms = timed(train_step, args.steps)
+    parts = forward_parts(policy, batch, args.steps)
+    step_ms = train_step_ms(policy, batch, args.steps)
     forward_ms = sum(parts.values())
     policy.eval()
-
-    observation = {
-        k: v[:1, 0] if k in (FRONT, WRIST) else v[:1] for k, v in batch.items() if k in (FRONT, WRIST, "task")
-    }
-    horizon = policy.config.n_action_steps
-
-    def query():
-        policy.reset()
-        policy.select_action(observation)
-
-    def one_chunk():
-        policy.reset()
-        for _ in range(horizon):
-            policy.select_action(observation)
-
-    query_ms = timed(query, args.steps)
-    per_step_ms = timed(one_chunk, args.steps) / horizon
-
+    query_ms, per_step_ms = select_action_ms(policy, batch, args.steps)
     params = {name: count / 1e6 for name, count in component_parameters(policy).items()}
     print(f"preset {args.preset.name}, batch {args.batch_size}, torch threads {torch.get_num_threads()}")
     print("parameters (M): " + ", ".join(f"{k} {v:.2f}" for k, v in params.items()))
@@ -130,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"  {'backward + AdamW (rest of the step)':<36} {step_ms - forward_ms:8.1f} ms")
     print(f"train step (forward + backward + AdamW)  {step_ms:8.1f} ms")
     print(f"select_action latency, query step (batch 1)  {query_ms:8.1f} ms")
-    print(f"select_action mean over a {horizon}-step chunk     {per_step_ms:8.1f} ms")
+    print(f"select_action mean over a {policy.config.n_action_steps}-step chunk     {per_step_ms:8.1f} ms")
     sys.stdout.flush()
 
 

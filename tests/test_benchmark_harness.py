@@ -164,6 +164,40 @@ def test_an_evaluation_on_its_own_lock_file_does_not_wait(tmp_path):
     evaluation.join()
 
 
+def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
+    out = no_bin_harness(tmp_path)
+    out.check_budget()
+    for policy, successes in (
+        ("mantis", [10.0, 40.0]),
+        ("mantis_state", [30.0, 90.0]),
+        ("act", [20.0, 60.0]),
+    ):
+        store_cell(tmp_path, out, Cell("main", Run(policy, "FetchPush-v4", 0), convergence=True), successes)
+    counts = {"mean_inferences_per_episode": 12.5, "inferences_per_step": 0.25}
+    store_cell(tmp_path, out, Cell("inference", Run("mantis", "FetchPush-v4", 0), "adaptive"), [70.0], counts)
+    floor = {
+        "task": "FetchPush-v4",
+        "seeds": list(range(1000, 1010)),
+        "solved": [True] + [False] * 9,
+        "success": 10.0,
+    }
+    store.write_json(out.output / "baselines" / "do_nothing-FetchPush-v4.json", floor)
+
+    cli.write_report(out.output)
+    summary = json.loads((out.output / "summary.json").read_text())
+    assert summary["budget"]["steps"] == SMOKE.steps and "cores" in summary["machine"]
+    rows = {(c["policy"], c["variant"], c["steps"]): c for c in summary["cells"]}
+    assert len(summary["cells"]) == 7  # three main cells at two checkpoints, one inference cell
+    assert rows[("mantis_tiny", "pixels", 10)]["success"] == 0.4
+    assert rows[("mantis_tiny", "state", 5)]["success"] == 0.3
+    assert rows[("act", "state", 10)]["floor"] == 0.1
+    assert rows[("mantis_tiny", "adaptive", 10)]["queries_per_episode"] == 12.5
+    assert rows[("mantis_tiny", "pixels", 5)]["queries_per_episode"] is None
+    assert rows[("act", "state", 10)]["train_s_per_step"] == pytest.approx(0.4)
+    published = cli.publish_report(out.output, tmp_path / "published")
+    assert {"summary.json", "results.md", "success_per_task.png"} <= {p.name for p in published}
+
+
 def test_tables_are_built_from_the_cell_jsons(tmp_path):
     out = no_bin_harness(tmp_path)
     for seed, successes in ((0, [0.0, 40.0]), (1, [20.0, 60.0])):
@@ -257,8 +291,10 @@ def test_every_policy_trains_on_the_same_data_steps_and_seed(tmp_path):
     for policy in plan.POLICIES:
         args = plan.train_args(policy, "benchmark", "vanilla", root, tmp_path / policy, budget, seed=2)
         assert shared <= set(args)
-        if policy != "mantis":
+        if not policy.startswith("mantis"):
             assert "--policy.pretrained_backbone_weights=null" in args  # offline: no ImageNet download
+    state = plan.train_args("mantis_state", "benchmark", "vanilla", root, tmp_path / "s", budget, seed=2)
+    assert "--policy.use_state=true" in state
     flawed = plan.train_args("mantis", "benchmark", "flawed_dvf", root, tmp_path / "f", budget, seed=2)
     assert "--policy.dvf_residual=false" in flawed
     language = plan.train_args(
@@ -271,7 +307,7 @@ def test_plan_covers_the_suites(tmp_path):
     budget = BUDGETS["quick"]
     cells, skipped = plan.plan_cells(budget, plan.SUITES, plan.POLICIES, language_data=None)
     by_suite = {suite: [c for c in cells if c.suite == suite] for suite in plan.SUITES}
-    assert len(by_suite["main"]) == len(budget.tasks) * 3 * len(budget.seeds)
+    assert len(by_suite["main"]) == len(budget.tasks) * 4 * len(budget.seeds)  # Mantis with and without state
     assert {c.run.variant for c in by_suite["ablation"]} == set(plan.ABLATIONS)
     assert len(by_suite["ablation"]) == 3 * len(budget.ablation_seeds) >= 9
     assert not by_suite["instructions"] and any("--language-data" in note for note in skipped)

@@ -30,6 +30,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -42,6 +43,7 @@ from .plots import plot_report
 from .results import build_report
 from .runner import METAWORLD_EVAL_LOCK, Harness
 from .store import write_json
+from .summary import build_summary
 from .tables import render_markdown
 from .tasks import BENCHMARK_TASKS, is_metaworld
 
@@ -77,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     print(markdown)
     print("plots:\n" + "\n".join(f"  {p}" for p in plots))
     print(f"results: {output / 'results.md'} and {output / 'results.json'}")
+    if args.publish:
+        print("published:\n" + "\n".join(f"  {p}" for p in publish_report(output, args.publish)))
     for failure in failures:
         print(f"FAILED {failure}", file=sys.stderr)
     return 1 if failures else 0
@@ -137,13 +141,27 @@ def _attempt(compute, cells, name: str) -> list[str]:
 
 
 def write_report(output: Path) -> tuple[str, list[Path]]:
-    """Rebuild results.json, results.md and the plots from the cell JSONs; return the markdown and plot paths."""
+    """Rebuild results.json, summary.json, results.md and the plots from the cell JSONs; return the markdown and
+    plot paths."""
     report = build_report(output)
     markdown = render_markdown(report)
     plots = plot_report(report, output / "plots")
     write_json(output / "results.json", report | {"plots": [str(p) for p in plots]})
+    if (output / "budget.json").exists():
+        write_json(output / "summary.json", build_summary(output))
     (output / "results.md").write_text(markdown)
     return markdown, plots
+
+
+def publish_report(output: Path, target: Path) -> list[Path]:
+    """Copy what the repository keeps of a report (summary.json, results.md, the plots) into `target`."""
+    target.mkdir(parents=True, exist_ok=True)
+    sources = [output / "summary.json", output / "results.md", *sorted((output / "plots").glob("*.png"))]
+    copied = []
+    for source in filter(Path.exists, sources):
+        shutil.copy2(source, target / source.name)
+        copied.append(target / source.name)
+    return copied
 
 
 def resolve_budget(args: argparse.Namespace) -> Budget:
@@ -191,6 +209,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--list", action="store_true", help="list the cells and whether each is done, then exit"
     )
     parser.add_argument("--report-only", action="store_true", help="only rebuild the tables and plots")
+    parser.add_argument(
+        "--publish",
+        type=Path,
+        help="after the report, copy summary.json, results.md and the plots here (e.g. benchmarks/results)",
+    )
     parser.add_argument("--speed-probe", help=argparse.SUPPRESS)  # internal: one speed measurement, JSON spec
     args = parser.parse_args(argv)
     unknown = set(args.suites) - set(SUITES) | set(args.policies) - set(POLICIES)

@@ -26,7 +26,7 @@ def timed_run(
 
 def eval_command(policy: str, bin_dir: Path) -> list[str]:
     """lerobot-eval, or for Mantis `mantis-eval` (lerobot-eval plus inference counts)."""
-    if policy == "mantis":
+    if policy.startswith("mantis"):
         return [sys.executable, "-m", "lerobot_mantis.tools.mantis_eval"]
     return [str(bin_dir / "lerobot-eval")]
 

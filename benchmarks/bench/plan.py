@@ -8,8 +8,15 @@ from .tasks import BENCHMARK_TASKS, env_args, is_metaworld
 REPO = Path(__file__).resolve().parents[2]
 TINY_PRESET = REPO / "configs" / "policy" / "mantis_tiny.json"
 EVAL_SEED = 1000  # lerobot-eval's default start seed, the same for every cell
-POLICIES = ("mantis", "act", "diffusion")
-POLICY_LABELS = {"mantis": "Mantis-tiny", "act": "ACT", "diffusion": "Diffusion Policy"}
+# "mantis" is the tiny preset as shipped (pixels + instruction); "mantis_state" adds the robot state, as ACT and DP
+# always read it.
+POLICIES = ("mantis", "mantis_state", "act", "diffusion")
+POLICY_LABELS = {
+    "mantis": "Mantis-tiny",
+    "mantis_state": "Mantis-tiny + state",
+    "act": "ACT",
+    "diffusion": "Diffusion Policy",
+}
 SUITES = ("main", "ablation", "inference", "instructions", "speed")
 ABLATIONS = ("vanilla", "flawed_dvf", "no_dvf")
 INFERENCE_MODES = ("chunk", "temporal_ensemble", "adaptive")
@@ -20,6 +27,7 @@ COMMON_POLICY_ARGS = ["--policy.device=cpu", "--policy.push_to_hub=false"]
 # the hub, so their backbones start from scratch like Mantis-tiny's.
 POLICY_ARGS = {
     ("mantis", "benchmark"): [f"--policy=include {TINY_PRESET}"],
+    ("mantis_state", "benchmark"): [f"--policy=include {TINY_PRESET}", "--policy.use_state=true"],
     ("act", "benchmark"): [
         "--policy.type=act",
         "--policy.pretrained_backbone_weights=null",
@@ -136,6 +144,24 @@ BUDGETS = {
         speed_steps=5,
         speed_repeats=5,
         final_eval_episodes=30,
+    ),
+    # Where policies part ways on Fetch (ACT: 40 % on FetchPickAndPlace-v4 at 1000 steps, 86.7 % at 2000).
+    "standard": Budget(
+        "standard",
+        steps=2000,
+        batch_size=8,
+        episodes=100,
+        metaworld_episodes=0,
+        eval_episodes=30,
+        metaworld_eval_episodes=10,
+        seeds=(0,),
+        ablation_seeds=(0, 1, 2),
+        convergence_points=4,
+        fetch_tasks=("FetchPush-v4", "FetchPickAndPlace-v4"),
+        metaworld_tasks=(),
+        focus_task="FetchPickAndPlace-v4",
+        speed_steps=10,
+        speed_repeats=10,
     ),
     "full": Budget(
         "full",

@@ -1,0 +1,72 @@
+"""`summary.json`: every measured cell of an output folder in one flat, machine-readable list, one entry per
+evaluated checkpoint, next to the do-nothing floor of the same scenes. This is what `--publish` commits to the
+repository (with the plots); the READMEs' result tables are rendered from it."""
+
+import json
+from pathlib import Path
+
+from .store import read_json
+
+SUMMARY_POLICIES = {
+    "mantis": "mantis_tiny",
+    "mantis_state": "mantis_tiny",
+    "act": "act",
+    "diffusion": "diffusion",
+}
+
+
+def summary_variant(cell: dict) -> str:
+    """The schema's variant of a cell: what Mantis sees in the main suite, the DVF variant in the ablation, the
+    inference mode, or the language supervision."""
+    if cell["suite"] == "main":
+        return "pixels" if cell["policy"] == "mantis" else "state"
+    if cell["suite"] == "inference":
+        return cell["inference_mode"]
+    if cell["suite"] == "instructions":
+        return "language_supervised" if cell["variant"] == "language" else "lu"
+    return cell["variant"]
+
+
+def cell_entries(cell: dict, budget: dict, floor: float | None) -> list[dict]:
+    """One summary entry per evaluated checkpoint of a cell JSON (success as a fraction)."""
+    base = {
+        "suite": cell["suite"],
+        "task": cell["task"],
+        "policy": SUMMARY_POLICIES[cell["policy"]],
+        "variant": summary_variant(cell),
+        "instruction_set": cell["instruction_set"],
+        "seed": cell["seed"],
+        "batch_size": budget["batch_size"],
+        "n_episodes": cell["n_episodes"],
+        "success_last_step": None,  # lerobot-eval reports success at any step only
+        "floor": floor,
+        "train_s_per_step": cell["train"].get("step_s"),
+        "wrong_object": None,
+    }
+    final_step = cell["convergence"][-1]["step"] if cell["convergence"] else budget["steps"]
+    return [
+        base
+        | {
+            "steps": point["step"],
+            "success": point["success"] / 100,
+            "queries_per_episode": cell["inferences_per_episode"] if point["step"] == final_step else None,
+        }
+        for point in cell["convergence"]
+    ]
+
+
+def machine_line(info: dict) -> str:
+    """A cell's `machine_info` in one line."""
+    return f"{info['cpu']}, {info['cores']} cores, {info['memory_gb']} GB, torch {info['torch']}"
+
+
+def build_summary(output: Path) -> dict:
+    """The summary of every cell JSON under `output/cells` (the speed probe aside), with the budget they ran at."""
+    budget = read_json(output / "budget.json")["budget"]
+    entries, machines = [], []
+    for path in sorted(p for p in (output / "cells").glob("*/*.json") if p.parent.name != "speed"):
+        cell = json.loads(path.read_text())
+        floor = read_json(output / "baselines" / f"do_nothing-{cell['task']}.json")
+        entries += cell_entries(cell, budget, floor["success"] / 100 if floor else None)
+        machines.append(machine_line(cell["machine"]))
+    return {"budget": budget, "machine": "; ".join(dict.fromkeys(machines)), "cells": entries}
