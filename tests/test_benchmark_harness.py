@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from bench import cli, commands, measures, plan, results, store, tasks  # noqa: E402
+from bench import cli, commands, measures, plan, publish, results, store, tasks  # noqa: E402
 from bench.plan import BUDGETS, Cell, Run  # noqa: E402
 from bench.runner import Harness  # noqa: E402
 
@@ -194,8 +194,16 @@ def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
     assert rows[("mantis_tiny", "adaptive", 10)]["queries_per_episode"] == 12.5
     assert rows[("mantis_tiny", "pixels", 5)]["queries_per_episode"] is None
     assert rows[("act", "state", 10)]["train_s_per_step"] == pytest.approx(0.4)
-    published = cli.publish_report(out.output, tmp_path / "published")
+    readme = tmp_path / "README.md"
+    readme.write_text("intro\n<!-- results:smoke:start -->\nold\n<!-- results:smoke:end -->\nrest\n")
+    published = publish.publish_report(out.output, tmp_path / "published", (readme,))
     assert {"summary.json", "results.md", "success_per_task.png"} <= {p.name for p in published}
+    text = readme.read_text()
+    assert "old" not in text and text.startswith("intro\n") and text.endswith("rest\n")
+    assert "| task | step | Mantis-tiny (pixels) | Mantis-tiny + state | ACT | do nothing |" in text
+    assert "| FetchPush-v4 | 10 | 40.0 | 90.0 | 60.0 | 10.0 |" in text
+    with pytest.raises(ValueError, match="results:smoke:start"):
+        publish.replace_block(tmp_path / "published" / "results.md", "smoke", "x")
 
 
 def test_tables_are_built_from_the_cell_jsons(tmp_path):

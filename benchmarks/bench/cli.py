@@ -30,7 +30,6 @@ import argparse
 import dataclasses
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -40,6 +39,7 @@ from tqdm import tqdm
 from .measures import speed_probe
 from .plan import BUDGETS, POLICIES, REPO, SUITES, Budget, Cell, plan_cells
 from .plots import plot_report
+from .publish import publish_report
 from .results import build_report
 from .runner import METAWORLD_EVAL_LOCK, Harness
 from .store import write_json
@@ -80,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
     print("plots:\n" + "\n".join(f"  {p}" for p in plots))
     print(f"results: {output / 'results.md'} and {output / 'results.json'}")
     if args.publish:
-        print("published:\n" + "\n".join(f"  {p}" for p in publish_report(output, args.publish)))
+        readmes = (REPO / "README.md", REPO / "benchmarks" / "README.md")
+        print("published:\n" + "\n".join(f"  {p}" for p in publish_report(output, args.publish, readmes)))
     for failure in failures:
         print(f"FAILED {failure}", file=sys.stderr)
     return 1 if failures else 0
@@ -153,17 +154,6 @@ def write_report(output: Path) -> tuple[str, list[Path]]:
     return markdown, plots
 
 
-def publish_report(output: Path, target: Path) -> list[Path]:
-    """Copy what the repository keeps of a report (summary.json, results.md, the plots) into `target`."""
-    target.mkdir(parents=True, exist_ok=True)
-    sources = [output / "summary.json", output / "results.md", *sorted((output / "plots").glob("*.png"))]
-    copied = []
-    for source in filter(Path.exists, sources):
-        shutil.copy2(source, target / source.name)
-        copied.append(target / source.name)
-    return copied
-
-
 def resolve_budget(args: argparse.Namespace) -> Budget:
     """The preset named by --budget with the command line's overrides applied."""
     overrides = {
@@ -212,7 +202,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--publish",
         type=Path,
-        help="after the report, copy summary.json, results.md and the plots here (e.g. benchmarks/results)",
+        help="after the report, copy summary.json, results.md and the plots here (e.g. benchmarks/results) and "
+        "render the budget's tables in README.md and benchmarks/README.md from summary.json",
     )
     parser.add_argument("--speed-probe", help=argparse.SUPPRESS)  # internal: one speed measurement, JSON spec
     args = parser.parse_args(argv)

@@ -1,0 +1,88 @@
+"""What the repository keeps of a report: `summary.json`, `results.md` and the plots copied into a folder, and the
+result tables of both READMEs rendered from `summary.json` between their `<!-- results:<budget>:start/end -->`
+markers, so that no number in them is typed by hand."""
+
+import json
+import shutil
+import statistics
+from pathlib import Path
+
+MAIN_COLUMNS = (("mantis_tiny", "pixels"), ("mantis_tiny", "state"), ("act", "state"), ("diffusion", "state"))
+COLUMN_LABELS = {
+    ("mantis_tiny", "pixels"): "Mantis-tiny (pixels)",
+    ("mantis_tiny", "state"): "Mantis-tiny + state",
+    ("act", "state"): "ACT",
+    ("diffusion", "state"): "Diffusion Policy",
+}
+
+
+def _percent(values: list[float]) -> str:
+    """Mean success in % over seeds, with the std when there are several."""
+    mean = 100 * statistics.mean(values)
+    return f"{mean:.1f} ± {100 * statistics.stdev(values):.1f}" if len(values) > 1 else f"{mean:.1f}"
+
+
+def _successes(cells: list[dict], **where) -> list[float]:
+    return [c["success"] for c in cells if all(c[k] == v for k, v in where.items())]
+
+
+def main_table(cells: list[dict]) -> list[str]:
+    """Success % per Fetch task and policy at every evaluated checkpoint, next to the do-nothing floor."""
+    main = [c for c in cells if c["suite"] == "main"]
+    columns = [col for col in MAIN_COLUMNS if any((c["policy"], c["variant"]) == col for c in main)]
+    if not columns:
+        return []
+    lines = [
+        "| task | step | " + " | ".join(COLUMN_LABELS[col] for col in columns) + " | do nothing |",
+        "|---|---|" + "---|" * (len(columns) + 1),
+    ]
+    for task in dict.fromkeys(c["task"] for c in main):
+        floor = next(c["floor"] for c in main if c["task"] == task)
+        for step in sorted({c["steps"] for c in main if c["task"] == task}):
+            values = [
+                _successes(main, task=task, steps=step, policy=policy, variant=variant)
+                for policy, variant in columns
+            ]
+            row = [_percent(v) if v else "–" for v in values]
+            lines.append(
+                f"| {task} | {step} | "
+                + " | ".join(row)
+                + f" | {_percent([floor]) if floor is not None else '–'} |"
+            )
+    return lines
+
+
+def summary_markdown(summary: dict) -> str:
+    """The README block of one budget: where it was measured, then the main table."""
+    budget = summary["budget"]
+    head = (
+        f"`{budget['name']}` budget: {budget['episodes']} expert demos per task, {budget['steps']} steps at batch "
+        f"{budget['batch_size']}, {budget['eval_episodes']} scenes from seed 1000 per checkpoint (success at any "
+        f"step, %); {summary['machine']}. Generated from `benchmarks/results/summary.json` by "
+        "`benchmarks/harness.py --publish`."
+    )
+    return "\n".join([head, "", *main_table(summary["cells"])]) + "\n"
+
+
+def replace_block(path: Path, name: str, text: str) -> None:
+    """Replace what stands between `<!-- results:<name>:start -->` and `<!-- results:<name>:end -->` in `path`."""
+    start, end = f"<!-- results:{name}:start -->", f"<!-- results:{name}:end -->"
+    content = path.read_text()
+    if start not in content or end not in content:
+        raise ValueError(f"{path} has no {start} ... {end} block: add both markers where the table belongs.")
+    before, rest = content.split(start, 1)
+    path.write_text(before + start + "\n" + text + end + rest.split(end, 1)[1])
+
+
+def publish_report(output: Path, target: Path, readmes: tuple[Path, ...] = ()) -> list[Path]:
+    """Copy summary.json, results.md and the plots into `target`, and render the budget's block in `readmes`."""
+    target.mkdir(parents=True, exist_ok=True)
+    sources = [output / "summary.json", output / "results.md", *sorted((output / "plots").glob("*.png"))]
+    copied = []
+    for source in filter(Path.exists, sources):
+        shutil.copy2(source, target / source.name)
+        copied.append(target / source.name)
+    summary = json.loads((output / "summary.json").read_text())
+    for readme in readmes:
+        replace_block(readme, summary["budget"]["name"], summary_markdown(summary))
+    return copied
