@@ -25,7 +25,7 @@ updt_s:0.300 data_s:0.100 smp/s:20 loss_action:0.400
 
 
 def no_bin_harness(tmp_path: Path, budget=SMOKE) -> Harness:
-    """A harness whose lerobot-train / lerobot-eval do not exist: any attempt to compute fails loudly."""
+    """A harness whose lerobot-train / mantis-eval do not exist: any attempt to compute fails loudly."""
     return Harness(tmp_path / "out", budget, bin_dir=tmp_path / "no-bin")
 
 
@@ -122,7 +122,7 @@ def test_a_metaworld_evaluation_waits_for_the_one_in_progress(tmp_path, capsys):
     def evaluate():
         try:
             out.evaluate(cell, SMOKE.steps)
-        except FileNotFoundError as error:  # the lerobot-eval of no_bin_harness does not exist
+        except FileNotFoundError as error:  # the mantis-eval of no_bin_harness does not exist
             raised.append(error)
 
     with store.exclusive(out.metaworld_eval_lock, "held by another evaluation"):
@@ -140,7 +140,7 @@ def test_fetch_evaluations_do_not_wait_for_metaworld_ones(tmp_path):
     cell = Cell("main", Run("act", "FetchPush-v4", 0))
     add_checkpoint(out, cell.run, SMOKE.steps)
     with store.exclusive(out.metaworld_eval_lock, "held by a Meta-World evaluation"):
-        with pytest.raises(FileNotFoundError, match="lerobot-eval"):
+        with pytest.raises(FileNotFoundError, match="mantis-eval"):
             out.evaluate(cell, SMOKE.steps)
 
 
@@ -152,7 +152,7 @@ def test_an_evaluation_on_its_own_lock_file_does_not_wait(tmp_path):
     ran_while_held = []
 
     def evaluate():
-        with pytest.raises(FileNotFoundError, match="lerobot-eval"):  # no_bin_harness has no lerobot-eval
+        with pytest.raises(FileNotFoundError, match="mantis-eval"):  # no_bin_harness has no mantis-eval
             out.evaluate(cell, SMOKE.steps)
         ran_while_held.append(True)
 

@@ -4,7 +4,6 @@ repository root, and reading what they write."""
 import json
 import re
 import statistics
-import sys
 import time
 from pathlib import Path
 
@@ -24,11 +23,10 @@ def timed_run(
     return time.perf_counter() - start, cpu
 
 
-def eval_command(policy: str, bin_dir: Path) -> list[str]:
-    """lerobot-eval, or for Mantis `mantis-eval` (lerobot-eval plus inference counts)."""
-    if policy.startswith("mantis"):
-        return [sys.executable, "-m", "lerobot_mantis.tools.mantis_eval"]
-    return [str(bin_dir / "lerobot-eval")]
+def eval_command(bin_dir: Path) -> list[str]:
+    """`mantis-eval` for every policy: lerobot-eval plus each episode's last-step success and multi-object flags
+    (and, for Mantis, its model queries). `bin_dir` holds the environment's console scripts."""
+    return [str(bin_dir / "mantis-eval")]
 
 
 def read_eval(eval_dir: Path) -> dict:
@@ -42,8 +40,12 @@ def read_eval(eval_dir: Path) -> dict:
     }
     counts = read_json(eval_dir / "inference_counts.json")
     if counts is not None:
-        summary["inferences_per_episode"] = counts["overall"]["mean_inferences_per_episode"]
-        summary["inferences_per_step"] = counts["overall"]["inferences_per_step"]
+        overall = counts["overall"]
+        summary["inferences_per_episode"] = overall["mean_inferences_per_episode"]
+        summary["inferences_per_step"] = overall["inferences_per_step"]
+        for key in ("success_last_step", "wrong_object", "wrong_destination"):
+            if overall.get(key) is not None:
+                summary[key] = 100.0 * overall[key]
     return summary
 
 

@@ -28,7 +28,12 @@ def cell_result(
         "n_episodes": final["n_episodes"],
         "inferences_per_episode": final.get("inferences_per_episode"),
         "inferences_per_step": final.get("inferences_per_step"),
-        "convergence": [{"step": e["step"], "success": e["success"]} for e in evaluations],
+        "convergence": [
+            {"step": e["step"], "success": e["success"], "success_last_step": e.get("success_last_step")}
+            for e in evaluations
+        ],
+        "wrong_object": final.get("wrong_object"),
+        "wrong_destination": final.get("wrong_destination"),
         "train": train,
         "expert_success_rate": record.get("expert_success_rate"),
         # The work this cell did itself: a training or evaluation shared with an earlier cell counts there.

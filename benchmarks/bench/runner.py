@@ -116,7 +116,7 @@ class Harness(Layout):
         shutil.rmtree(eval_dir, ignore_errors=True)
         eval_dir.parent.mkdir(parents=True, exist_ok=True)
         args = eval_args(self.checkpoint(cell.run, step), cell, n, eval_dir)
-        command = [*eval_command(cell.run.policy, self.bin_dir), *args]
+        command = [*eval_command(self.bin_dir), *args]
         with self.eval_turn(cell):
             tqdm.write(f"evaluating {cell.id} at step {step}")
             wall, cpu = timed_run(command, eval_dir.with_suffix(".log"), self.echo, evaluation=True)

@@ -27,6 +27,10 @@ def summary_variant(cell: dict) -> str:
     return cell["variant"]
 
 
+def _fraction(percent: float | None) -> float | None:
+    return None if percent is None else percent / 100
+
+
 def cell_entries(cell: dict, budget: dict, floor: float | None) -> list[dict]:
     """One summary entry per evaluated checkpoint of a cell JSON (success as a fraction)."""
     base = {
@@ -38,10 +42,8 @@ def cell_entries(cell: dict, budget: dict, floor: float | None) -> list[dict]:
         "seed": cell["seed"],
         "batch_size": budget["batch_size"],
         "n_episodes": cell["n_episodes"],
-        "success_last_step": None,  # lerobot-eval reports success at any step only
         "floor": floor,
         "train_s_per_step": cell["train"].get("step_s"),
-        "wrong_object": None,
     }
     final_step = cell["convergence"][-1]["step"] if cell["convergence"] else budget["steps"]
     return [
@@ -49,7 +51,9 @@ def cell_entries(cell: dict, budget: dict, floor: float | None) -> list[dict]:
         | {
             "steps": point["step"],
             "success": point["success"] / 100,
+            "success_last_step": _fraction(point.get("success_last_step")),  # None where it was not measured
             "queries_per_episode": cell["inferences_per_episode"] if point["step"] == final_step else None,
+            "wrong_object": _fraction(cell.get("wrong_object")) if point["step"] == final_step else None,
         }
         for point in cell["convergence"]
     ]
