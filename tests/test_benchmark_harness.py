@@ -206,6 +206,32 @@ def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
         publish.replace_block(tmp_path / "published" / "results.md", "smoke", "x")
 
 
+def test_language_suite_covers_the_multi_object_tasks_and_reports_wrong_objects(tmp_path):
+    budget = BUDGETS["standard"]
+    cells, skipped = plan.plan_cells(budget, ("language",), plan.POLICIES, language_data=None)
+    assert {c.run.task for c in cells} == {"FetchPickPlaceZones-v0", "FetchPushMulti-v0"}
+    assert {c.instruction_set for c in cells} == {"id", "paraphrase", "reasoning"}
+    assert {(c.run.policy, c.run.variant) for c in cells} == {
+        ("mantis", "vanilla"),
+        ("act", "vanilla"),
+        ("diffusion", "vanilla"),
+    }
+    assert any("--language-data" in note for note in skipped)
+    supervised, _ = plan.plan_cells(budget, ("language",), plan.POLICIES, language_data=tmp_path / "qa")
+    assert len(supervised) == 2 * 4 * 3
+
+    out = no_bin_harness(tmp_path)
+    out.check_budget()
+    cell = Cell("language", Run("act", "FetchPickPlaceZones-v0", 0), instruction_set="paraphrase")
+    outcomes = {"mean_inferences_per_episode": None, "inferences_per_step": None, "wrong_object": 0.25}
+    stored = store_cell(tmp_path, out, cell, [20.0], outcomes | {"success_last_step": 0.1})
+    assert stored["wrong_object"] == 25.0 and stored["convergence"][-1]["success_last_step"] == 10.0
+    markdown, _ = cli.write_report(out.output)
+    assert "| FetchPickPlaceZones-v0 | ACT | – | 20.0 (25.0) | – |" in markdown
+    (entry,) = json.loads((out.output / "summary.json").read_text())["cells"]
+    assert entry["variant"] == "state" and entry["wrong_object"] == 0.25 and entry["success_last_step"] == 0.1
+
+
 def test_tables_are_built_from_the_cell_jsons(tmp_path):
     out = no_bin_harness(tmp_path)
     for seed, successes in ((0, [0.0, 40.0]), (1, [20.0, 60.0])):

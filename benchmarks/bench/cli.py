@@ -112,7 +112,8 @@ def run_suites(
     harness.check_budget()
     failures = _attempt(harness.run_cell, tqdm(cells, desc=f"{harness.budget.name} cells"), "{suite}/{id}")
     fetch_main = [c for c in cells if c.suite == "main" and not is_metaworld(c.run.task)]
-    for task in dict.fromkeys(c.run.task for c in fetch_main):
+    floored = [c.run.task for c in cells if c.suite in ("main", "language") and not is_metaworld(c.run.task)]
+    for task in dict.fromkeys(floored):
         harness.do_nothing(task)
     if harness.budget.final_eval_episodes > harness.budget.eval_episodes:
         finished = [c for c in fetch_main if harness.cell_path(c).exists()]

@@ -17,10 +17,19 @@ POLICY_LABELS = {
     "act": "ACT",
     "diffusion": "Diffusion Policy",
 }
-SUITES = ("main", "ablation", "inference", "instructions", "speed")
+SUITES = ("main", "ablation", "inference", "instructions", "language", "speed")
 ABLATIONS = ("vanilla", "flawed_dvf", "no_dvf")
 INFERENCE_MODES = ("chunk", "temporal_ensemble", "adaptive")
 INSTRUCTION_SETS = ("id", "heldout")
+MULTI_OBJECT_SETS = ("id", "paraphrase", "reasoning")  # recorded with "id"; the others are unseen wordings
+# The language suite's models: Mantis with and without language supervision, and the two that cannot read the
+# instruction (the reference for what reading it adds).
+LANGUAGE_MODELS = (
+    ("mantis", "language"),
+    ("mantis", "vanilla"),
+    ("act", "vanilla"),
+    ("diffusion", "vanilla"),
+)
 COMMON_POLICY_ARGS = ["--policy.device=cpu", "--policy.push_to_hub=false"]
 # What the suites train ("benchmark": CPU-sized) and LeRobot's own sizes ("default", speed suite only; Mantis-tiny has
 # one size, the paper-sized model does not fit this machine). ACT and DP would fetch ImageNet resnet18 weights from
@@ -84,6 +93,7 @@ class Budget:
     # The final checkpoint of every Fetch main cell again on this many scenes from EVAL_SEED (with the do-nothing
     # floor on the same scenes), when more than eval_episodes: a tighter success estimate than the checkpoints'.
     final_eval_episodes: int = 0
+    language_tasks: tuple[str, ...] = ()  # the multi-object tasks of the language suite
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -162,6 +172,7 @@ BUDGETS = {
         focus_task="FetchPickAndPlace-v4",
         speed_steps=10,
         speed_repeats=10,
+        language_tasks=("FetchPickPlaceZones-v0", "FetchPushMulti-v0"),
     ),
     "full": Budget(
         "full",
@@ -262,6 +273,12 @@ def plan_cells(
             )
         else:
             cells += instruction_cells(budget)
+    if "language" in suites:
+        cells += language_cells(budget, policies, language_data is not None)
+        if language_data is None and budget.language_tasks:
+            skipped.append(
+                "language: language-supervised Mantis needs --language-data (the other models run)"
+            )
     return cells, skipped
 
 
@@ -272,6 +289,19 @@ def instruction_cells(budget: Budget) -> list[Cell]:
         Cell("instructions", Run("mantis", budget.focus_task, seed, variant), instruction_set=instruction_set)
         for variant in ("language", "vanilla")
         for instruction_set in INSTRUCTION_SETS
+        for seed in budget.seeds
+    ]
+
+
+def language_cells(budget: Budget, policies: tuple[str, ...], supervised: bool) -> list[Cell]:
+    """The language table: every model of LANGUAGE_MODELS (language-supervised Mantis only with conversations) on
+    each multi-object task, evaluated on the recorded wordings and on the two unseen sets."""
+    models = [(p, v) for p, v in LANGUAGE_MODELS if p in policies and (v != "language" or supervised)]
+    return [
+        Cell("language", Run(policy, task, seed, variant), instruction_set=instruction_set)
+        for task in budget.language_tasks
+        for policy, variant in models
+        for instruction_set in MULTI_OBJECT_SETS
         for seed in budget.seeds
     ]
 

@@ -51,6 +51,9 @@ def build_report(output: Path) -> dict:
         "ablation": _suite_rows(by_suite.get("ablation", []), ("task", "variant")),
         "inference": _suite_rows(by_suite.get("inference", []), ("task", "inference_mode")),
         "instructions": _suite_rows(by_suite.get("instructions", []), ("task", "variant", "instruction_set")),
+        "language": _suite_rows(
+            by_suite.get("language", []), ("task", "policy", "variant", "instruction_set")
+        ),
         "speed": speed[-1] if speed else None,
         "cells": [
             {
@@ -83,6 +86,8 @@ def _suite_rows(cells: list[dict], keys: tuple[str, ...]) -> list[dict]:
             "params_m": mean_or_none([c["train"].get("params_m") for c in members]),
             "inferences_per_episode": mean_or_none([c["inferences_per_episode"] for c in members]),
             "inferences_per_step": mean_or_none([c["inferences_per_step"] for c in members]),
+            "wrong_object": mean_or_none([c.get("wrong_object") for c in members]),
+            "wrong_destination": mean_or_none([c.get("wrong_destination") for c in members]),
             "convergence": _mean_curve([c["convergence"] for c in members]),
             "loss_curves": [c["train"]["loss_curve"] for c in members],
         }

@@ -22,8 +22,10 @@ def summary_variant(cell: dict) -> str:
         return "pixels" if cell["policy"] == "mantis" else "state"
     if cell["suite"] == "inference":
         return cell["inference_mode"]
-    if cell["suite"] == "instructions":
+    if cell["suite"] in ("instructions", "language") and cell["policy"] == "mantis":
         return "language_supervised" if cell["variant"] == "language" else "lu"
+    if cell["suite"] == "language":
+        return "state"
     return cell["variant"]
 
 

@@ -1,6 +1,14 @@
 """The report as markdown: one function per section of results.md."""
 
-from .plan import ABLATIONS, EVAL_SEED, INFERENCE_MODES, INSTRUCTION_SETS, POLICIES, POLICY_LABELS
+from .plan import (
+    ABLATIONS,
+    EVAL_SEED,
+    INFERENCE_MODES,
+    INSTRUCTION_SETS,
+    MULTI_OBJECT_SETS,
+    POLICIES,
+    POLICY_LABELS,
+)
 from .results import by_task_and_policy, mean_or_none
 from .tasks import HELD_OUT_EPISODES, HELD_OUT_SEED
 
@@ -14,6 +22,7 @@ def render_markdown(report: dict) -> str:
         _ablation_section,
         _inference_section,
         _instructions_section,
+        _language_section,
         _speed_section,
         _cell_times_section,
     )
@@ -211,6 +220,31 @@ def _instructions_section(report: dict) -> list[str]:
         entries = [
             _pct(cell[(task, variant, s)]) if (task, variant, s) in cell else "–" for s in INSTRUCTION_SETS
         ]
+        lines.append(f"| {task} | {model} | " + " | ".join(entries) + " |")
+    lines.append("")
+    return lines
+
+
+def _language_section(report: dict) -> list[str]:
+    """Success and wrong-object rate per multi-object task, model and instruction set."""
+    if not report.get("language"):
+        return []
+    lines = ["### Language: recorded vs unseen wordings on the multi-object tasks", ""]
+    lines += ["| task | model | " + " | ".join(f"{s} % (wrong object %)" for s in MULTI_OBJECT_SETS) + " |"]
+    lines += ["|---|---|" + "---|" * len(MULTI_OBJECT_SETS)]
+    cell = {(r["task"], r["policy"], r["variant"], r["instruction_set"]): r for r in report["language"]}
+    for task, policy, variant in dict.fromkeys(
+        (r["task"], r["policy"], r["variant"]) for r in report["language"]
+    ):
+        model = (
+            {"language": "Mantis", "vanilla": "Mantis-LU"}[variant]
+            if policy == "mantis"
+            else POLICY_LABELS[policy]
+        )
+        entries = []
+        for instruction_set in MULTI_OBJECT_SETS:
+            row = cell.get((task, policy, variant, instruction_set))
+            entries.append(f"{_pct(row)} ({_num(row['wrong_object'], '.1f')})" if row else "–")
         lines.append(f"| {task} | {model} | " + " | ".join(entries) + " |")
     lines.append("")
     return lines
