@@ -32,6 +32,17 @@ class ScriptedExperts(torch.nn.Module):
         )
 
 
+class ExpertOnGroundTruth(ScriptedExperts):
+    """Each sub-env's expert fed from that env's raw ground-truth observation."""
+
+    def __init__(self, vec_env, task: str):
+        super().__init__(task, len(vec_env.envs))
+        self.vec_env = vec_env
+
+    def raw_observations(self, batch: dict) -> list[dict]:
+        return [env.last_raw_observation for env in self.vec_env.envs]
+
+
 def eval_rollout(env_cfg, vec_env, policy, seeds: list[int]) -> dict:
     """lerobot-eval's rollout of `policy` on `vec_env` (closed afterwards) with `env_cfg`'s env processors."""
     env_preprocessor, env_postprocessor = env_cfg.get_env_processors()

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.datasets import LeRobotDataset
-from lerobot_eval_rollout import ScriptedExperts, eval_rollout
+from lerobot_eval_rollout import ExpertOnGroundTruth, eval_rollout
 
 from lerobot_mantis.datagen.record import main as record_main
 from lerobot_mantis.datagen.record import record_dataset
@@ -283,17 +283,6 @@ def test_pixel_env_keeps_the_observation_contract_without_the_goal_in_the_state(
         assert env.task_description in paraphrases
     finally:
         env.close()
-
-
-class ExpertOnGroundTruth(ScriptedExperts):
-    """Each sub-env's expert fed from that env's raw ground-truth observation."""
-
-    def __init__(self, vec_env: gym.vector.SyncVectorEnv, task: str):
-        super().__init__(task, len(vec_env.envs))
-        self.vec_env = vec_env
-
-    def raw_observations(self, batch: dict) -> list[dict]:
-        return [env.last_raw_observation for env in self.vec_env.envs]
 
 
 @pytest.mark.slow

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 import torch
-from lerobot_eval_rollout import ScriptedExperts
+from lerobot_eval_rollout import ExpertOnGroundTruth
 
 from lerobot_mantis.envs import FetchEnv
 from lerobot_mantis.tools.mantis_eval import _summary, episode_outcomes, recording, step_flags
@@ -36,15 +36,6 @@ def test_outcomes_are_read_at_each_envs_last_step():
     summary = _summary([o | {"steps": 3} for o in outcomes])
     assert summary["success_last_step"] == 0.5 and summary["wrong_object"] == 1.0
     assert summary["mean_inferences_per_episode"] is None  # no query log: not a Mantis policy
-
-
-class ExpertOnGroundTruth(ScriptedExperts):
-    def __init__(self, vec_env, task: str):
-        super().__init__(task, len(vec_env.envs))
-        self.vec_env = vec_env
-
-    def raw_observations(self, batch: dict) -> list[dict]:
-        return [env.last_raw_observation for env in self.vec_env.envs]
 
 
 @pytest.mark.slow
