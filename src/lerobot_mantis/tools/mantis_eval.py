@@ -39,15 +39,12 @@ def episode_counts(query_log: Tensor, done: Tensor) -> list[dict]:
 
 def step_flags(info: dict, num_envs: int) -> dict[str, np.ndarray]:
     """This step's (B,) outcome flags of a vector env's `info`, from `final_info` for the envs that just ended."""
+    final = info.get("final_info") if isinstance(info.get("final_info"), dict) else {}
+    ended = np.asarray(info.get("_final_info", np.ones(num_envs, bool)), bool)
     flags = {}
-    for key in OUTCOME_FLAGS:
+    for key in (k for k in OUTCOME_FLAGS if k in info or k in final):
         value = np.asarray(info.get(key, np.zeros(num_envs, bool)), bool)
-        final = info.get("final_info")
-        if isinstance(final, dict) and key in final:
-            ended = np.asarray(info.get("_final_info", np.ones(num_envs, bool)), bool)
-            value = np.where(ended, np.asarray(final[key], bool), value)
-        if key in info or (isinstance(final, dict) and key in final):
-            flags[key] = value
+        flags[key] = np.where(ended, np.asarray(final[key], bool), value) if key in final else value
     return flags
 
 
@@ -65,15 +62,14 @@ def episode_outcomes(success: Tensor, done: Tensor, flags: list[dict[str, np.nda
 
 def _summary(episodes: list[dict]) -> dict:
     n = max(len(episodes), 1)
-    inferences = sum(e.get("inferences", 0) for e in episodes)
     steps = sum(e["steps"] for e in episodes)
+    counted = any("inferences" in e for e in episodes)  # only a policy that logs its queries (Mantis)
+    inferences = sum(e.get("inferences", 0) for e in episodes)
     summary = {
         "n_episodes": len(episodes),
-        "mean_inferences_per_episode": inferences / n if any("inferences" in e for e in episodes) else None,
+        "mean_inferences_per_episode": inferences / n if counted else None,
         "mean_steps_per_episode": steps / n,
-        "inferences_per_step": inferences / max(steps, 1)
-        if any("inferences" in e for e in episodes)
-        else None,
+        "inferences_per_step": inferences / max(steps, 1) if counted else None,
         "success_last_step": sum(e["success_last_step"] for e in episodes) / n,
     }
     for key in OUTCOME_FLAGS:
