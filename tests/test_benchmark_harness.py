@@ -53,7 +53,7 @@ def store_cell(tmp_path: Path, out: Harness, cell: Cell, successes: list[float],
     """Write the cell's result JSON as run_cell does, from lerobot-style eval outputs (one per checkpoint)."""
     log = tmp_path / f"{cell.id}.log"
     log.write_text(TRAIN_LOG)
-    train = {"wall_s": 12.0, "steps": SMOKE.steps, **commands.summarize_train_log(log)}
+    train = {"wall_s": 12.0, "steps": SMOKE.steps, **commands.summarize_train_log([log])}
     steps = [SMOKE.steps * (i + 1) // len(successes) for i in range(len(successes))]
     evaluations = [
         {
@@ -212,13 +212,12 @@ def test_language_suite_covers_the_multi_object_tasks_and_reports_wrong_objects(
     assert {c.run.task for c in cells} == {"FetchPickPlaceZones-v0", "FetchPushMulti-v0"}
     assert {c.instruction_set for c in cells} == {"id", "paraphrase", "reasoning"}
     assert {(c.run.policy, c.run.variant) for c in cells} == {
+        ("mantis", "language"),  # learns from the harness's scene QA of the task: needs no --language-data
         ("mantis", "vanilla"),
         ("act", "vanilla"),
         ("diffusion", "vanilla"),
     }
-    assert any("--language-data" in note for note in skipped)
-    supervised, _ = plan.plan_cells(budget, ("language",), plan.POLICIES, language_data=tmp_path / "qa")
-    assert len(supervised) == 2 * 4 * 3
+    assert not skipped and len(cells) == 2 * 4 * 3
 
     out = no_bin_harness(tmp_path)
     out.check_budget()
@@ -364,6 +363,10 @@ def test_output_folder_refuses_another_budget(tmp_path):
     no_bin_harness(tmp_path).check_budget()  # the same budget again is fine
     with pytest.raises(SystemExit, match="another budget"):
         no_bin_harness(tmp_path, dataclasses.replace(SMOKE, steps=20)).check_budget()
+    # A run over one task of the same budget keeps the record of the others.
+    no_bin_harness(tmp_path, dataclasses.replace(SMOKE, fetch_tasks=("FetchReach-v4",))).check_budget()
+    stored = json.loads((tmp_path / "out" / "budget.json").read_text())["budget"]
+    assert stored["fetch_tasks"] == list(dict.fromkeys([*SMOKE.fetch_tasks, "FetchReach-v4"]))
 
 
 def test_eval_summary_tolerates_missing_inference_counts(tmp_path):
@@ -414,3 +417,120 @@ def test_harness_end_to_end_on_a_micro_budget(tmp_path):
     assert "on 2 evaluation scenes (seeds 1000-1001)" in markdown
     assert cli.main(argv) == 0  # resumed: the finished cell is read back, not recomputed
     assert json.loads(result_path.read_text()) == result
+
+
+def test_language_supervised_runs_learn_from_the_tasks_own_scene_qa(tmp_path, monkeypatch):
+    monkeypatch.setattr(tasks, "SCENE_QA_SCENES", 2)
+    out = no_bin_harness(tmp_path)
+    out.language_data = tmp_path / "given"
+    zones = Run("mantis", "FetchPickPlaceZones-v0", 0, "language")
+    root = out.language_data_for(zones)
+    assert root == out.dataset_root(zones.task).with_name("FetchPickPlaceZones-v0-scene_qa")
+    items = json.loads((root / "json_files" / "scene_qa.json").read_text())
+    assert {item["scene"] for item in items} == {0, 1} and "zone_side" in {item["kind"] for item in items}
+    assert out.language_data_for(zones) == root  # generated once
+    # Single-object tasks (the instructions suite) read --language-data; unsupervised runs read nothing new.
+    assert out.language_data_for(Run("mantis", "FetchPush-v4", 0, "language")) == tmp_path / "given"
+    args = plan.train_args("mantis", "benchmark", "language", tmp_path, tmp_path / "t", SMOKE, 0, root)
+    assert f"--policy.language_data_path={root}" in args
+
+
+@pytest.mark.slow
+def test_an_interrupted_training_resumes_from_its_last_checkpoint(tmp_path):
+    """lerobot-train killed after its first checkpoint: the harness resumes it (sample-exact) instead of starting
+    over, and its summary says from which step."""
+    import subprocess
+    import time
+
+    budget = dataclasses.replace(SMOKE, steps=12, batch_size=2, episodes=1, convergence_points=6)
+    out = Harness(tmp_path / "bench", budget)
+    run = Run("act", "FetchReach-v4", 0)
+    out.ensure_dataset(run.task)
+    train_dir = out.run_dir(run) / "train"
+    args = plan.train_args("act", "benchmark", "vanilla", out.dataset_root(run.task), train_dir, budget, 0)
+    last = out.checkpoints_dir(run) / "last"
+    out.run_dir(run).mkdir(parents=True)
+    log = (out.run_dir(run) / "train.log").open("w")  # where the harness's own first segment logs
+    process = subprocess.Popen(
+        [str(out.bin_dir / "lerobot-train"), *args], stdout=log, stderr=subprocess.STDOUT
+    )
+    try:
+        while not last.exists() and process.poll() is None:
+            time.sleep(0.2)
+    finally:
+        process.kill()
+        process.wait()
+        log.close()
+    first = int(last.resolve().name)
+    assert first < budget.steps, "the training ended before it could be interrupted"
+    summary = out.train(run)
+    assert summary["resumed_from_step"] == first
+    assert out.checkpoint_steps(run)[-1] == budget.steps
+    assert (out.run_dir(run) / f"train-resumed{first:06d}.log").exists()
+    assert not list(out.checkpoints_dir(run).glob("*/training_state"))
+    assert summary["loss_curve"][-1]["step"] == budget.steps
+
+
+def _entry(suite, policy, variant, success, steps=2000, seed=0, instruction_set="id", **extra):
+    """One summary.json cell entry."""
+    return {
+        "suite": suite,
+        "task": extra.pop("task", "FetchPickAndPlace-v4"),
+        "policy": policy,
+        "variant": variant,
+        "instruction_set": instruction_set,
+        "seed": seed,
+        "steps": steps,
+        "success": success,
+        "queries_per_episode": extra.pop("queries", None),
+        "wrong_object": extra.pop("wrong_object", None),
+    }
+
+
+def test_targets_are_judged_from_the_summary():
+    from bench.targets import judge_targets
+
+    zones = "FetchPickPlaceZones-v0"
+    cells = [
+        _entry("main", "act", "state", 0.5, steps=1000),
+        _entry("main", "act", "state", 0.8),
+        _entry("main", "mantis_tiny", "state", 0.9),
+        _entry("main", "mantis_tiny", "pixels", 0.1),
+        *[_entry("ablation", "mantis_tiny", "vanilla", s, seed=i) for i, s in enumerate((0.3, 0.2, 0.25))],
+        *[_entry("ablation", "mantis_tiny", "flawed_dvf", s, seed=i) for i, s in enumerate((0.1, 0.2, 0.15))],
+        *[_entry("ablation", "mantis_tiny", "no_dvf", s, seed=i) for i in range(2) for s in (0.1,)],
+        _entry("inference", "mantis_tiny", "temporal_ensemble", 0.9, queries=50.0),
+        _entry("inference", "mantis_tiny", "adaptive", 0.85, queries=20.0),
+        _entry("language", "mantis_tiny", "language_supervised", 0.8, task=zones),
+        _entry(
+            "language", "mantis_tiny", "language_supervised", 0.3, task=zones, instruction_set="paraphrase"
+        ),
+        _entry("language", "act", "state", 0.2, task=zones, wrong_object=0.4),
+        _entry("language", "diffusion", "state", 0.0, task=zones, wrong_object=0.0),
+    ]
+    budget = {
+        "fetch_tasks": ["FetchPickAndPlace-v4"],
+        "focus_task": "FetchPickAndPlace-v4",
+        "ablation_seeds": [0, 1, 2],
+        "language_tasks": [zones],
+    }
+    verdicts = {v["target"]: v for v in judge_targets({"budget": budget, "cells": cells})}
+    state = verdicts["FetchPickAndPlace-v4: Mantis-tiny (state) ≥ ACT + 5"]
+    assert (state["status"], state["gap"]) == (
+        "met",
+        "+5.0 points",
+    )  # 90 vs 80 at the final step, not 50 at 1000
+    pixels = verdicts["FetchPickAndPlace-v4: Mantis-tiny (pixels) ≥ ACT"]
+    assert (pixels["status"], pixels["gap"]) == ("not met", "-70.0 points")
+    ablation = next(v for t, v in verdicts.items() if "ablation" in t)
+    assert ablation["status"] == "not measured" and "no_dvf has 2 of 3 seeds" in ablation["measured"]
+    ate = next(v for t, v in verdicts.items() if "ATE" in t)
+    assert ate["status"] == "met" and "(40.0 %)" in ate["measured"]
+    assert verdicts[f"{zones}: Mantis ≥ 80 % on `id`"]["status"] == "met"
+    paraphrase = verdicts[f"{zones}: Mantis ≥ 70 % on `paraphrase`"]
+    assert (paraphrase["status"], paraphrase["gap"]) == ("not met", "-40.0 points")
+    assert verdicts[f"{zones}: Mantis ≥ 50 % on `reasoning`"]["status"] == "not measured"
+    act = verdicts[f"{zones}: act moves the wrong block at chance (66.7 % of its attempts)"]
+    assert act["status"] == "met" and "66.7 % wrong" in act["measured"]  # 40 wrong of 60 attempts
+    diffusion = verdicts[f"{zones}: diffusion moves the wrong block at chance (66.7 % of its attempts)"]
+    assert diffusion["status"] == "not met" and diffusion["measured"] == "no block moved in any episode"

@@ -302,3 +302,58 @@ def test_scene_qa_generation_is_deterministic_and_refuses_existing_roots(tmp_pat
         assert (tmp_path / "a" / sub).read_bytes() == (tmp_path / "b" / sub).read_bytes()
     with pytest.raises(FileExistsError):
         generate_scene_qa(tmp_path / "a", scenes=1)
+
+
+@pytest.mark.parametrize("task", ["FetchPickPlaceZones-v0", "FetchPushMulti-v0"])
+def test_multi_object_scene_qa_answers_match_the_frames(tmp_path, task):
+    from lerobot_mantis.datagen.multi_object_qa import RANK_WORDS
+    from lerobot_mantis.envs.instructions import MULTI_OBJECT_INSTRUCTIONS, OBJECT_COLOURS
+
+    root = tmp_path / "set"
+    generate_scene_qa(root, scenes=4, seed=1, task=task, progress=False)
+    items = json.loads((root / "json_files" / "scene_qa.json").read_text())
+    assert len(ConversationDataset(root)) == len(items)
+    expected_kinds = {"rank", "pair_side", "exclusion", "knowledge"} | (
+        {"zone_side"} if "Zones" in task else set()
+    )
+    assert {item["kind"] for item in items} == expected_kinds
+    # The blocks' order along the image from their pixels (rows below the arm's blue shoulder), independently of the
+    # simulator facts the answers come from.
+    masks = {
+        "red": lambda r, g, b: (r > 120) & (g < 60) & (b < 60),
+        "blue": lambda r, g, b: (b > 120) & (r < 60) & (g < 110),
+        "yellow": lambda r, g, b: (r > 120) & (g > 100) & (b < 60),
+    }
+    for scene in range(4):
+        scene_items = [item for item in items if item["scene"] == scene]
+        front = np.asarray(Image.open(root / "images" / "scene_qa" / f"{scene:06d}_front.png")).astype(int)
+        lower = front[int(0.45 * front.shape[0]) :]
+        centres = {c: np.argwhere(masks[c](*np.moveaxis(lower, -1, 0)))[:, 1].mean() for c in OBJECT_COLOURS}
+        in_image_order = sorted(OBJECT_COLOURS, key=centres.get)
+        ranks = [item for item in scene_items if item["kind"] == "rank"]
+        assert [item["messages"][-1]["content"] for item in ranks] == in_image_order
+        assert [
+            words in item["messages"][0]["content"]
+            for item, words in zip(ranks, RANK_WORDS.values(), strict=True)
+        ] == [True] * 3
+        for item in scene_items:
+            question, answer = item["messages"][0]["content"], item["messages"][-1]["content"]
+            assert answer in item["choices"]
+            if item["kind"] == "pair_side":
+                first, second = sorted((c for c in OBJECT_COLOURS if c in question), key=question.index)
+                assert answer == ("left" if centres[first] < centres[second] else "right")
+            if (
+                item["kind"] == "zone_side"
+            ):  # the front camera faces the robot: its left is the picture's right
+                assert answer == ("right" if "robot's left" in question else "left")
+    # No sentence or reference of the unseen sets is asked about: only the concepts they lean on.
+    unseen = MULTI_OBJECT_INSTRUCTIONS[task]["reasoning"]
+    references = [text for text, _ in unseen.objects + unseen.destinations]
+    sentences = [
+        text
+        for name in ("paraphrase", "reasoning")
+        for text, *_ in MULTI_OBJECT_INSTRUCTIONS[task][name].texts()
+    ]
+    for item in items:
+        question = item["messages"][0]["content"]
+        assert not any(text in question for text in references + sentences)

@@ -49,11 +49,12 @@ def read_eval(eval_dir: Path) -> dict:
     return summary
 
 
-def summarize_train_log(log_path: Path) -> dict:
-    """Mean seconds per step (update + data loading), final loss and loss curve from a lerobot-train log."""
-    rows = parse_train_log(log_path)
+def summarize_train_log(log_paths: list[Path]) -> dict:
+    """Mean seconds per step (update + data loading), final loss and loss curve from a lerobot-train log and its
+    resumed segments, in order."""
+    rows = parse_train_log(log_paths)
     timed = rows[1:] or rows  # the first logged window includes the warm-up
-    params = dict(re.findall(r"num_(learnable|total)_params=(\d+)", log_path.read_text()))
+    params = dict(re.findall(r"num_(learnable|total)_params=(\d+)", log_paths[0].read_text()))
     return {
         "params_m": int(params["total"]) / 1e6 if "total" in params else None,
         "trainable_params_m": int(params["learnable"]) / 1e6 if "learnable" in params else None,
@@ -63,6 +64,6 @@ def summarize_train_log(log_path: Path) -> dict:
     }
 
 
-def loss_plot(log_path: Path, out_path: Path, title: str) -> str | None:
-    """Plot the losses of a lerobot-train log to `out_path`; its path, or None when the log has no loss line."""
-    return str(plot) if (plot := plot_losses(log_path, out_path, title)) else None
+def loss_plot(log_paths: list[Path], out_path: Path, title: str) -> str | None:
+    """Plot the losses of a lerobot-train run's logs to `out_path`; its path, or None when they have no loss line."""
+    return str(plot) if (plot := plot_losses(log_paths, out_path, title)) else None

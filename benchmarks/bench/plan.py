@@ -261,8 +261,10 @@ def plan_cells(
             for seed in budget.ablation_seeds
         ]
     if "inference" in suites:
+        # On Mantis-tiny + state: from scratch, pixels-only Mantis stays at the do-nothing floor at these budgets,
+        # where every inference mode ties; the inference modes are compared on the Mantis checkpoint that succeeds.
         cells += [
-            Cell("inference", Run("mantis", budget.focus_task, seed), inference_mode=mode)
+            Cell("inference", Run("mantis_state", budget.focus_task, seed), inference_mode=mode)
             for mode in INFERENCE_MODES
             for seed in budget.seeds
         ]
@@ -274,11 +276,7 @@ def plan_cells(
         else:
             cells += instruction_cells(budget)
     if "language" in suites:
-        cells += language_cells(budget, policies, language_data is not None)
-        if language_data is None and budget.language_tasks:
-            skipped.append(
-                "language: language-supervised Mantis needs --language-data (the other models run)"
-            )
+        cells += language_cells(budget, policies)
     return cells, skipped
 
 
@@ -293,10 +291,11 @@ def instruction_cells(budget: Budget) -> list[Cell]:
     ]
 
 
-def language_cells(budget: Budget, policies: tuple[str, ...], supervised: bool) -> list[Cell]:
-    """The language table: every model of LANGUAGE_MODELS (language-supervised Mantis only with conversations) on
-    each multi-object task, evaluated on the recorded wordings and on the two unseen sets."""
-    models = [(p, v) for p, v in LANGUAGE_MODELS if p in policies and (v != "language" or supervised)]
+def language_cells(budget: Budget, policies: tuple[str, ...]) -> list[Cell]:
+    """The language table: every model of LANGUAGE_MODELS on each multi-object task, evaluated on the recorded
+    wordings and on the two unseen sets (the language-supervised Mantis learns from the harness's scene QA of the
+    task)."""
+    models = [(p, v) for p, v in LANGUAGE_MODELS if p in policies]
     return [
         Cell("language", Run(policy, task, seed, variant), instruction_set=instruction_set)
         for task in budget.language_tasks

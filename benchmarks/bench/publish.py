@@ -7,6 +7,8 @@ import shutil
 import statistics
 from pathlib import Path
 
+from .targets import targets_table
+
 MAIN_COLUMNS = (("mantis_tiny", "pixels"), ("mantis_tiny", "state"), ("act", "state"), ("diffusion", "state"))
 COLUMN_LABELS = {
     ("mantis_tiny", "pixels"): "Mantis-tiny (pixels)",
@@ -53,7 +55,7 @@ def main_table(cells: list[dict]) -> list[str]:
 
 
 def summary_markdown(summary: dict) -> str:
-    """The README block of one budget: where it was measured, then the main table."""
+    """The README block of one budget: where it was measured, the main table, then the verdict on every target."""
     budget = summary["budget"]
     head = (
         f"`{budget['name']}` budget: {budget['episodes']} expert demos per task, {budget['steps']} steps at batch "
@@ -61,7 +63,16 @@ def summary_markdown(summary: dict) -> str:
         f"step, %); {summary['machine']}. Generated from `benchmarks/results/summary.json` by "
         "`benchmarks/harness.py --publish`."
     )
-    return "\n".join([head, "", *main_table(summary["cells"])]) + "\n"
+    targets = [
+        "",
+        "Targets (met, not met with the measured gap, or not measured yet):",
+        "",
+        *targets_table(summary["targets"]),
+    ]
+    return (
+        "\n".join([head, "", *main_table(summary["cells"]), *(targets if summary.get("targets") else [])])
+        + "\n"
+    )
 
 
 def replace_block(path: Path, name: str, text: str) -> None:

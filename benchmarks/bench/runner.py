@@ -12,11 +12,13 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from lerobot_mantis.envs import MULTI_OBJECT_TASKS
+
 from .commands import eval_command, loss_plot, read_eval, summarize_train_log, timed_run
 from .measures import cell_result, constant_action_errors, do_nothing_success, held_out_action_error
 from .plan import EVAL_SEED, POLICY_ARGS, Cell, Run, eval_args, train_args
 from .store import Layout, exclusive, machine_info, read_json, write_json
-from .tasks import is_metaworld, record_demonstrations, record_held_out
+from .tasks import generate_task_scene_qa, is_metaworld, record_demonstrations, record_held_out
 
 # One lerobot-eval on Meta-World (5 envs × 500 steps of 480² frames) peaks at ≈ 6 GB of RSS for each of the
 # three policies with EVALUATION_ENV (10-14 GB for ACT / DP without it), so by default harness processes on
@@ -43,9 +45,11 @@ class Harness(Layout):
             raise SystemExit(
                 f"{self.output} holds results of another budget ({stored['fingerprint']}); pass another --output."
             )
-        write_json(
-            path, {"budget": dataclasses.asdict(self.budget), "fingerprint": self.budget.fingerprint()}
-        )
+        budget = dataclasses.asdict(self.budget)
+        if stored is not None:  # a run over fewer tasks or seeds (--fetch-tasks ...) keeps the others' record
+            for key in ("seeds", "ablation_seeds", "fetch_tasks", "metaworld_tasks", "language_tasks"):
+                budget[key] = list(dict.fromkeys([*stored["budget"].get(key, []), *budget[key]]))
+        write_json(path, {"budget": budget, "fingerprint": self.budget.fingerprint()})
 
     def ensure_dataset(self, task: str) -> dict:
         """Record the task's scripted demonstrations once; return the recording summary."""
@@ -60,37 +64,61 @@ class Harness(Layout):
         return summary
 
     def train(self, run: Run) -> dict:
-        """Train `run` with lerobot-train unless it finished before; return its summary (wall time, step time...)."""
+        """Train `run` with lerobot-train unless it finished before; return its summary (wall time, step time...).
+
+        A run interrupted after a checkpoint resumes from it (lerobot-train --resume, sample-exact); its wall and
+        CPU time are then those of the last segment (`resumed_from_step`), the step time is over every segment."""
         run_dir = self.run_dir(run)
         summary_path = run_dir / "train.json"
         if (summary := read_json(summary_path)) is not None:
             return summary | {"reused": True}
-        train_dir, log_path = run_dir / "train", run_dir / "train.log"
-        shutil.rmtree(train_dir, ignore_errors=True)  # an unfinished run: lerobot-train needs a new folder
-        run_dir.mkdir(parents=True, exist_ok=True)
-        args = train_args(
-            run.policy,
-            "benchmark",
-            run.variant,
-            self.dataset_root(run.task),
-            train_dir,
-            self.budget,
-            run.seed,
-            self.language_data,
-        )
-        tqdm.write(f"training {run.task} {run.name} seed {run.seed}")
+        train_dir, last = run_dir / "train", self.checkpoints_dir(run) / "last"
+        resumed_from = int(last.resolve().name) if (last / "training_state").is_dir() else None
+        if resumed_from is None:
+            shutil.rmtree(
+                train_dir, ignore_errors=True
+            )  # nothing to resume: lerobot-train needs a new folder
+            run_dir.mkdir(parents=True, exist_ok=True)
+            args = train_args(
+                run.policy,
+                "benchmark",
+                run.variant,
+                self.dataset_root(run.task),
+                train_dir,
+                self.budget,
+                run.seed,
+                self.language_data_for(run),
+            )
+            tqdm.write(f"training {run.task} {run.name} seed {run.seed}")
+        else:
+            args = [f"--config_path={last / 'pretrained_model' / 'train_config.json'}", "--resume=true"]
+            tqdm.write(f"resuming {run.task} {run.name} seed {run.seed} from step {resumed_from}")
+        log_path = run_dir / ("train.log" if resumed_from is None else f"train-resumed{resumed_from:06d}.log")
         wall, cpu = timed_run([str(self.bin_dir / "lerobot-train"), *args], log_path, self.echo)
         for state in self.checkpoints_dir(run).glob("*/training_state"):
-            shutil.rmtree(state)  # optimizer state (ACT: ~400 MB per checkpoint); runs are never resumed
+            shutil.rmtree(state)  # optimizer state (ACT: ~400 MB per checkpoint), needed no more
+        logs = [run_dir / "train.log", *sorted(run_dir.glob("train-resumed*.log"))]  # in step order
         summary = {
             "wall_s": wall,
             "cpu_s": cpu,
             "steps": self.budget.steps,
-            **summarize_train_log(log_path),
-            "loss_plot": loss_plot(log_path, run_dir / "loss_curve.png", run.name),
+            "resumed_from_step": resumed_from,
+            **summarize_train_log(logs),
+            "loss_plot": loss_plot(logs, run_dir / "loss_curve.png", run.name),
         }
         write_json(summary_path, summary)
         return summary
+
+    def language_data_for(self, run: Run) -> Path | None:
+        """The conversations a language-supervised run learns from: for a multi-object task the harness's own scene
+        QA of it (generated once), else --language-data."""
+        if run.variant != "language" or run.task not in MULTI_OBJECT_TASKS:
+            return self.language_data
+        root = self.dataset_root(run.task).with_name(f"{run.task}-scene_qa")
+        if not root.exists():
+            tqdm.write(f"generating the scene QA of {run.task}")
+            write_json(root.with_name(f"{root.name}.json"), generate_task_scene_qa(run.task, root))
+        return root
 
     def checkpoint_steps(self, run: Run) -> list[int]:
         """The steps of the run's checkpoints still on disk, in order."""

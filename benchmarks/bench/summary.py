@@ -1,11 +1,12 @@
 """`summary.json`: every measured cell of an output folder in one flat, machine-readable list, one entry per
-evaluated checkpoint, next to the do-nothing floor of the same scenes. This is what `--publish` commits to the
+evaluated checkpoint, next to the do-nothing floor of the same scenes, and the verdict on every target. This is what `--publish` commits to the
 repository (with the plots); the READMEs' result tables are rendered from it."""
 
 import json
 from pathlib import Path
 
 from .store import read_json
+from .targets import judge_targets
 
 SUMMARY_POLICIES = {
     "mantis": "mantis_tiny",
@@ -75,4 +76,5 @@ def build_summary(output: Path) -> dict:
         floor = read_json(output / "baselines" / f"do_nothing-{cell['task']}.json")
         entries += cell_entries(cell, budget, floor["success"] / 100 if floor else None)
         machines.append(machine_line(cell["machine"]))
-    return {"budget": budget, "machine": "; ".join(dict.fromkeys(machines)), "cells": entries}
+    summary = {"budget": budget, "machine": "; ".join(dict.fromkeys(machines)), "cells": entries}
+    return summary | {"targets": judge_targets(summary)}

@@ -3,11 +3,13 @@
 from pathlib import Path
 
 from lerobot_mantis.datagen.record import record_dataset
+from lerobot_mantis.datagen.scene_qa import generate_scene_qa
 
 FETCH_CAMERA_SIZE = 128  # front and wrist alike: Diffusion Policy needs every camera at the same shape
 # Expert episodes for the held-out action error: seeds disjoint from the recordings (0..) and the evaluations (1000..).
 HELD_OUT_SEED = 5000
 HELD_OUT_EPISODES = 5
+SCENE_QA_SCENES = 200  # mantis-scene-qa's default
 
 # The benchmark's 5-task subset, one or two per LeRobot difficulty group (lerobot/envs/metaworld_config.json). Each
 # goal is a visible object (drawer, button, hole, peg, shelf), not an invisible goal site, so the image and the
@@ -69,4 +71,12 @@ def record_held_out(task: str, root: Path) -> None:
         front_size=FETCH_CAMERA_SIZE,
         wrist_size=FETCH_CAMERA_SIZE,
         progress=False,
+    )
+
+
+def generate_task_scene_qa(task: str, root: Path) -> dict:
+    """Write the scene-QA conversations of a Fetch task (SCENE_QA_SCENES scenes, seed 0) at `root`; return the
+    summary."""
+    return generate_scene_qa(
+        root, SCENE_QA_SCENES, seed=0, task=task, front_size=FETCH_CAMERA_SIZE, wrist_size=FETCH_CAMERA_SIZE
     )

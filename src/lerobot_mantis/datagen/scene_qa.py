@@ -16,6 +16,10 @@ Colour, side and count questions are only asked when the block (and for "side" t
 The set is written in the official layout that `ConversationDataset` reads: ``<root>/json_files/scene_qa.json``
 and ``<root>/images/scene_qa/<scene>_{front,wrist}.png``. Each item has both frames (``<image>\\n<image>\\n`` then
 the question), one assistant answer, and ``"choices"`` (the candidate answers) and ``"kind"`` for scoring.
+
+``--task FetchPickPlaceZones-v0`` / ``FetchPushMulti-v0`` asks about the multi-object scenes instead, as they are at
+reset (every block and marker in view): the blocks' order in the image, which colour is where, knowledge of
+colours and which zone is on the robot's side (`lerobot_mantis.datagen.multi_object_qa`).
 """
 
 import argparse
@@ -31,13 +35,18 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from lerobot_mantis.envs.fetch import FRONT_CAMERA_CONFIG, HIDDEN_GEOM_GROUP, image_x, make_fetch_env
+from lerobot_mantis.datagen.multi_object_qa import multi_object_questions
+from lerobot_mantis.envs.fetch import (
+    FRONT_CAMERA_CONFIG,
+    HIDDEN_GEOM_GROUP,
+    MULTI_OBJECT_TASKS,
+    image_x,
+    make_fetch_env,
+)
 
 NAME = "scene_qa"
-TASKS = (
-    "FetchPickAndPlace-v4",
-    "FetchPush-v4",
-)  # the Fetch tasks with a block (Push keeps its gripper closed)
+SINGLE_BLOCK_TASKS = ("FetchPickAndPlace-v4", "FetchPush-v4")  # Push keeps its gripper closed
+TASKS = SINGLE_BLOCK_TASKS + MULTI_OBJECT_TASKS
 COLOURS = {
     "red": (0.85, 0.1, 0.1, 1.0),
     "green": (0.1, 0.7, 0.15, 1.0),
@@ -153,8 +162,21 @@ def _make_scene(env, camera: _SceneCamera, rng: np.random.Generator) -> tuple[di
     return observation, facts
 
 
-def _item(kind: str, answer: str, images: list[str], scene: int) -> dict:
-    question, choices = QUESTIONS[kind]
+def _single_block_scene(env, camera: _SceneCamera, rng: np.random.Generator) -> tuple[dict, list[tuple]]:
+    """One randomised single-block scene: its observation and (kind, question, answer, choices) items."""
+    observation, facts = _make_scene(env, camera, rng)
+    return observation, [
+        (kind, *QUESTIONS[kind][:1], answer, QUESTIONS[kind][1]) for kind, answer in scene_questions(facts)
+    ]
+
+
+def _multi_object_scene(env, rng: np.random.Generator) -> tuple[dict, list[tuple]]:
+    """One multi-object scene as reset draws it: its observation and (kind, question, answer, choices) items."""
+    observation, _ = env.reset(seed=int(rng.integers(2**31)))
+    return observation, multi_object_questions(*env.unwrapped.scene_facts(), rng)
+
+
+def _item(kind: str, question: str, answer: str, choices, images: list[str], scene: int) -> dict:
     prompt = "<image>\n" * len(images) + question
     return {
         "messages": [{"role": "user", "content": prompt}, {"role": "assistant", "content": answer}],
@@ -174,10 +196,11 @@ def generate_scene_qa(
     wrist_size: int = 64,
     progress: bool = True,
 ) -> dict:
-    """Write a scene-QA set of `scenes` random scenes to the new folder `root`; return a summary of its answers."""
+    """Write a scene-QA set of `scenes` random scenes to the new folder `root`; return a summary of its answers
+    (how many of each ``kind=answer``)."""
     root = Path(root)
     if task not in TASKS:
-        raise ValueError(f"Scene QA needs a Fetch task with a block: one of {TASKS}, got {task!r}.")
+        raise ValueError(f"Scene QA needs a Fetch task with blocks: one of {TASKS}, got {task!r}.")
     if scenes <= 0:
         raise ValueError(f"scenes must be a positive number, got {scenes}.")
     if root.exists():
@@ -186,25 +209,28 @@ def generate_scene_qa(
     staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
     rng = np.random.default_rng(seed)
     env = make_fetch_env(task, front_size=front_size, wrist_size=wrist_size)
-    camera = _SceneCamera(env.unwrapped.model, front_size)
+    camera = None if task in MULTI_OBJECT_TASKS else _SceneCamera(env.unwrapped.model, front_size)
     items = []
     try:
         image_dir = staging / "images" / NAME
         image_dir.mkdir(parents=True)
         for scene in tqdm(range(scenes), desc="scene QA", disable=not progress):
-            observation, facts = _make_scene(env, camera, rng)
+            observation, questions = (
+                _multi_object_scene(env, rng) if camera is None else _single_block_scene(env, camera, rng)
+            )
             names = [f"{scene:06d}_front.png", f"{scene:06d}_wrist.png"]
             for name, camera_name in zip(names, ("front", "wrist"), strict=True):
                 Image.fromarray(observation["pixels"][camera_name]).save(image_dir / name)
-            items += [_item(kind, answer, names, scene) for kind, answer in scene_questions(facts)]
+            items += [_item(*question, names, scene) for question in questions]
         (staging / "json_files").mkdir()
         (staging / "json_files" / f"{NAME}.json").write_text(json.dumps(items, indent=1))
         staging.rename(root)
     finally:
-        camera.close()
+        if camera is not None:
+            camera.close()
         env.close()
         shutil.rmtree(staging, ignore_errors=True)
-    answers = Counter((item["kind"], item["messages"][-1]["content"]) for item in items)
+    answers = Counter(f"{item['kind']}={item['messages'][-1]['content']}" for item in items)
     return {
         "root": str(root),
         "scenes": scenes,
@@ -236,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileExistsError) as error:
         print(f"mantis-scene-qa: error: {error}", file=sys.stderr)
         return 2
-    answers = ", ".join(f"{kind}={answer}: {n}" for (kind, answer), n in summary["answers"].items())
+    answers = ", ".join(f"{answer}: {n}" for answer, n in summary["answers"].items())
     print(
         f"Wrote {summary['items']} questions about {summary['scenes']} scenes to {summary['root']} ({answers})"
     )

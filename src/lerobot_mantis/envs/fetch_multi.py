@@ -362,8 +362,9 @@ class MultiObjectFetchEnv(MujocoFetchEnv):
         ]
         return objects, destinations
 
-    def _simulated_facts(self) -> tuple[list[dict], list[dict]]:
-        """The facts read back from the simulation: rendered colours, current positions, the robot's own axes."""
+    def scene_facts(self) -> tuple[list[dict], list[dict]]:
+        """The facts of every block and destination (see `Referent.holds`) read back from the simulation: rendered
+        colours, current positions, the robot's own axes."""
         names = list(COLOUR_RGBA)
         palette = np.array([COLOUR_RGBA[name] for name in names])
         colours = [
@@ -402,7 +403,7 @@ class MultiObjectFetchEnv(MujocoFetchEnv):
         if text not in self._meanings:
             raise ValueError(f"{text!r} is not an instruction of {self.task}.")
         object_ref, destination_ref = self._meanings[text]
-        object_facts, destination_facts = self._simulated_facts()
+        object_facts, destination_facts = self.scene_facts()
         objects, destinations = (
             _denoted(object_ref, object_facts),
             _denoted(destination_ref, destination_facts),

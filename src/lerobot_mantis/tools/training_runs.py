@@ -70,10 +70,13 @@ def parse_steps(value: str) -> int:
     return int(float(value.rstrip("KMB")) * scale)
 
 
-def parse_train_log(log_path: Path) -> list[dict[str, float]]:
-    """One dict per logged training step: `step` plus every numeric metric of the line (loss*, updt_s, data_s...)."""
+def parse_train_log(log_path: Path | list[Path]) -> list[dict[str, float]]:
+    """One dict per logged training step: `step` plus every numeric metric of the line (loss*, updt_s, data_s...).
+
+    Several logs (a run and its resumed segments, in order) read as one."""
+    text = "\n".join(p.read_text() for p in ([log_path] if isinstance(log_path, Path) else log_path))
     rows = []
-    for line in log_path.read_text().splitlines():
+    for line in text.splitlines():
         start = line.find(" step:")
         if start < 0:
             continue
@@ -88,8 +91,11 @@ def parse_train_log(log_path: Path) -> list[dict[str, float]]:
     return rows
 
 
-def plot_losses(log_path: Path, out_path: Path, title: str = "Mantis-tiny training losses") -> Path | None:
-    """Loss curves (every `loss*` metric) from lerobot-train's log lines; None when the log has none."""
+def plot_losses(
+    log_path: Path | list[Path], out_path: Path, title: str = "Mantis-tiny training losses"
+) -> Path | None:
+    """Loss curves (every `loss*` metric) from lerobot-train's log lines (see `parse_train_log`); None when the
+    log has none."""
     rows = parse_train_log(log_path)
     keys = sorted(
         {key for row in rows for key in row if key.startswith("loss")}, key=lambda k: (k != "loss", k)
