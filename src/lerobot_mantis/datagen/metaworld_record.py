@@ -16,7 +16,6 @@ The dataset is written to a hidden staging folder next to ``root`` and renamed t
 error, Ctrl-C or SIGTERM leaves no half-written dataset behind.
 """
 
-import argparse
 import sys
 import time
 import warnings
@@ -31,6 +30,7 @@ from lerobot_mantis.datagen.record import (
     RecordingError,
     add_frame,
     dataset_features,
+    recording_parser,
     report_recording,
     staged_dataset,
 )
@@ -146,16 +146,10 @@ def record_metaworld_dataset(
 
 def main(argv: list[str] | None = None) -> int:
     """Console entry point (`python -m lerobot_mantis.datagen.metaworld_record`)."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="drawer-open-v3", help="Meta-World v3 task (default: %(default)s)")
-    parser.add_argument("--episodes", type=int, required=True, help="scripted episodes to run")
-    parser.add_argument("--root", type=Path, required=True, help="new folder for the dataset")
-    parser.add_argument(
-        "--seed", type=int, default=0, help="seed of the first episode (default: %(default)s)"
+    parser = recording_parser(
+        "mantis-record-metaworld", __doc__.split("\n\n")[0], "drawer-open-v3", "Meta-World v3 task"
     )
     parser.add_argument("--max-steps", type=int, default=MAX_EPISODE_STEPS, help="step limit per episode")
-    parser.add_argument("--repo-id", default=None, help="dataset repo id (default: local/<root name>)")
-    parser.add_argument("--keep-failures", action="store_true", help="also keep unsuccessful episodes")
     args = parser.parse_args(argv)
     return report_recording(
         "mantis-record-metaworld",

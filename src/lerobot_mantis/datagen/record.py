@@ -298,14 +298,24 @@ def report_recording(program: str, record) -> int:
     return 0
 
 
-def _parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="mantis-record", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--task", default="FetchPush-v4", help="Fetch task id (default: %(default)s)")
-    parser.add_argument("--episodes", type=int, required=True, help="expert episodes to run")
+def recording_parser(
+    program: str, description: str, default_task: str, task_help: str
+) -> argparse.ArgumentParser:
+    """The options every recorder CLI shares (task, episodes, root, seed, repo id, failures kept)."""
+    parser = argparse.ArgumentParser(prog=program, description=description)
+    parser.add_argument("--task", default=default_task, help=f"{task_help} (default: %(default)s)")
+    parser.add_argument("--episodes", type=int, required=True, help="scripted expert episodes to run")
     parser.add_argument("--root", type=Path, required=True, help="new folder for the dataset")
     parser.add_argument(
         "--seed", type=int, default=0, help="seed of the first episode (default: %(default)s)"
     )
+    parser.add_argument("--repo-id", default=None, help="dataset repo id (default: local/<root name>)")
+    parser.add_argument("--keep-failures", action="store_true", help="also keep unsuccessful episodes")
+    return parser
+
+
+def _parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = recording_parser("mantis-record", __doc__.split("\n\n")[0], "FetchPush-v4", "Fetch task id")
     parser.add_argument("--front-size", type=int, default=128, help="front camera side in px")
     parser.add_argument("--wrist-size", type=int, default=64, help="wrist camera side in px")
     parser.add_argument("--episode-length", type=int, default=50, help="steps per episode")
@@ -315,8 +325,6 @@ def _parse_args(argv: list[str] | None) -> argparse.Namespace:
         choices=ALL_INSTRUCTION_SETS,
         help="paraphrase set (multi-object tasks: id only)",
     )
-    parser.add_argument("--repo-id", default=None, help="dataset repo id (default: local/<root name>)")
-    parser.add_argument("--keep-failures", action="store_true", help="also keep unsuccessful episodes")
     return parser.parse_args(argv)
 
 
