@@ -227,6 +227,7 @@ def test_language_suite_covers_the_multi_object_tasks_and_reports_wrong_objects(
     assert stored["wrong_object"] == 25.0 and stored["convergence"][-1]["success_last_step"] == 10.0
     markdown, _ = cli.write_report(out.output)
     assert "| FetchPickPlaceZones-v0 | ACT | – | 20.0 (25.0) | – |" in markdown
+    assert (out.output / "plots" / "language.png").stat().st_size > 0
     (entry,) = json.loads((out.output / "summary.json").read_text())["cells"]
     assert entry["variant"] == "state" and entry["wrong_object"] == 0.25 and entry["success_last_step"] == 0.1
 

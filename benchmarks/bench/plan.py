@@ -22,14 +22,14 @@ ABLATIONS = ("vanilla", "flawed_dvf", "no_dvf")
 INFERENCE_MODES = ("chunk", "temporal_ensemble", "adaptive")
 INSTRUCTION_SETS = ("id", "heldout")
 MULTI_OBJECT_SETS = ("id", "paraphrase", "reasoning")  # recorded with "id"; the others are unseen wordings
-# The language suite's models: Mantis with and without language supervision, and the two that cannot read the
-# instruction (the reference for what reading it adds).
-LANGUAGE_MODELS = (
-    ("mantis", "language"),
-    ("mantis", "vanilla"),
-    ("act", "vanilla"),
-    ("diffusion", "vanilla"),
-)
+# The language suite's models and their labels: Mantis with and without language supervision, and the two that
+# cannot read the instruction (the reference for what reading it adds).
+LANGUAGE_MODELS = {
+    ("mantis", "language"): "Mantis",
+    ("mantis", "vanilla"): "Mantis-LU",
+    ("act", "vanilla"): "ACT",
+    ("diffusion", "vanilla"): "Diffusion Policy",
+}
 COMMON_POLICY_ARGS = ["--policy.device=cpu", "--policy.push_to_hub=false"]
 # What the suites train ("benchmark": CPU-sized) and LeRobot's own sizes ("default", speed suite only; Mantis-tiny has
 # one size, the paper-sized model does not fit this machine). ACT and DP would fetch ImageNet resnet18 weights from

@@ -2,12 +2,13 @@
 
 from pathlib import Path
 
-from .plan import ABLATIONS, INFERENCE_MODES, POLICY_LABELS
+from .plan import ABLATIONS, INFERENCE_MODES, LANGUAGE_MODELS, MULTI_OBJECT_SETS, POLICY_LABELS
 from .results import by_task_and_policy
 
 
 def plot_report(report: dict, plots_dir: Path) -> list[Path]:
-    """Success per task, convergence (success vs training step) and loss curves, as PNGs under `plots_dir`."""
+    """Success per task, convergence (success vs training step), loss curves, the ablation and inference bars and
+    the language sets, as PNGs under `plots_dir`."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -25,6 +26,8 @@ def plot_report(report: dict, plots_dir: Path) -> list[Path]:
         rows = sorted(report[suite], key=lambda r: order.index(r[key]))
         if rows:
             written.append(_suite_bars(suite, key, rows, plots_dir / f"{suite}.png"))
+    if report.get("language"):
+        written.append(_language_sets(report["language"], plots_dir / "language.png"))
     return written
 
 
@@ -121,6 +124,36 @@ def _suite_bars(suite: str, key: str, rows: list[dict], path: Path) -> Path:
                     va="bottom",
                 )
     ax.set(ylabel="success (%)", ylim=(0, 105), title=f"Mantis-tiny: {suite}")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _language_sets(rows: list[dict], path: Path) -> Path:
+    """Success per instruction set and model on each multi-object task, the wrong-object rate marked on each bar."""
+    import matplotlib.pyplot as plt
+
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    cell = {(r["task"], r["policy"], r["variant"], r["instruction_set"]): r for r in rows}
+    models = [m for m in LANGUAGE_MODELS if any((r["policy"], r["variant"]) == m for r in rows)]
+    width = 0.8 / len(models)
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.6 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks, strict=True):
+        for i, model in enumerate(models):
+            xs = [s + (i - (len(models) - 1) / 2) * width for s in range(len(MULTI_OBJECT_SETS))]
+            found = [cell.get((task, *model, s)) for s in MULTI_OBJECT_SETS]
+            ax.bar(xs, [r["success"] if r else 0 for r in found], width, label=LANGUAGE_MODELS[model])
+            marks = [
+                (x, r["wrong_object"])
+                for x, r in zip(xs, found, strict=True)
+                if r and r["wrong_object"] is not None
+            ]
+            if marks:
+                ax.plot(*zip(*marks, strict=True), "kx", markersize=5)
+        ax.plot([], [], "kx", label="wrong object (%)")
+        ax.set_xticks(range(len(MULTI_OBJECT_SETS)), MULTI_OBJECT_SETS)
+        ax.set(title=task, ylabel="success (%)", ylim=(0, 105))
+        ax.legend(fontsize=7)
+    fig.suptitle("Recorded (id) vs unseen instructions")
     fig.tight_layout()
     return _save(fig, path)
 

@@ -5,6 +5,7 @@ from .plan import (
     EVAL_SEED,
     INFERENCE_MODES,
     INSTRUCTION_SETS,
+    LANGUAGE_MODELS,
     MULTI_OBJECT_SETS,
     POLICIES,
     POLICY_LABELS,
@@ -236,11 +237,7 @@ def _language_section(report: dict) -> list[str]:
     for task, policy, variant in dict.fromkeys(
         (r["task"], r["policy"], r["variant"]) for r in report["language"]
     ):
-        model = (
-            {"language": "Mantis", "vanilla": "Mantis-LU"}[variant]
-            if policy == "mantis"
-            else POLICY_LABELS[policy]
-        )
+        model = LANGUAGE_MODELS[(policy, variant)]
         entries = []
         for instruction_set in MULTI_OBJECT_SETS:
             row = cell.get((task, policy, variant, instruction_set))
