@@ -164,6 +164,9 @@ def test_an_evaluation_on_its_own_lock_file_does_not_wait(tmp_path):
     evaluation.join()
 
 
+MAIN_KEYS = [("mantis_tiny", "pixels"), ("mantis_tiny", "state"), ("act", "state")]
+
+
 def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
     out = no_bin_harness(tmp_path)
     out.check_budget()
@@ -174,7 +177,9 @@ def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
     ):
         store_cell(tmp_path, out, Cell("main", Run(policy, "FetchPush-v4", 0), convergence=True), successes)
     counts = {"mean_inferences_per_episode": 12.5, "inferences_per_step": 0.25}
-    store_cell(tmp_path, out, Cell("inference", Run("mantis", "FetchPush-v4", 0), "adaptive"), [70.0], counts)
+    store_cell(
+        tmp_path, out, Cell("inference", Run("mantis_state", "FetchPush-v4", 0), "adaptive"), [70.0], counts
+    )
     floor = {
         "task": "FetchPush-v4",
         "seeds": list(range(1000, 1010)),
@@ -193,6 +198,12 @@ def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
     assert rows[("act", "state", 10)]["floor"] == 0.1
     assert rows[("mantis_tiny", "adaptive", 10)]["queries_per_episode"] == 12.5
     assert rows[("mantis_tiny", "pixels", 5)]["queries_per_episode"] is None
+    assert [rows[(p, v, 10)]["use_state"] for p, v in MAIN_KEYS + [("mantis_tiny", "adaptive")]] == [
+        False,
+        True,
+        True,
+        True,
+    ]
     assert rows[("act", "state", 10)]["train_s_per_step"] == pytest.approx(0.4)
     readme = tmp_path / "README.md"
     readme.write_text("intro\n<!-- results:smoke:start -->\nold\n<!-- results:smoke:end -->\nrest\n")
@@ -242,7 +253,9 @@ def test_tables_are_built_from_the_cell_jsons(tmp_path):
     for variant, success in (("vanilla", 50.0), ("no_dvf", 20.0)):
         store_cell(tmp_path, out, Cell("ablation", Run("mantis", "FetchPush-v4", 0, variant)), [success])
     counts = {"mean_inferences_per_episode": 12.5, "inferences_per_step": 0.25}
-    store_cell(tmp_path, out, Cell("inference", Run("mantis", "FetchPush-v4", 0), "adaptive"), [70.0], counts)
+    store_cell(
+        tmp_path, out, Cell("inference", Run("mantis_state", "FetchPush-v4", 0), "adaptive"), [70.0], counts
+    )
     store_cell(tmp_path, out, Cell("inference", Run("mantis", "FetchPush-v4", 0), "chunk"), [60.0])
 
     report = results.build_report(out.output)

@@ -41,6 +41,8 @@ def cell_entries(cell: dict, budget: dict, floor: float | None) -> list[dict]:
         "task": cell["task"],
         "policy": SUMMARY_POLICIES[cell["policy"]],
         "variant": summary_variant(cell),
+        "use_state": cell["policy"]
+        != "mantis",  # ACT and DP always read the robot state; Mantis-tiny with +state
         "instruction_set": cell["instruction_set"],
         "seed": cell["seed"],
         "batch_size": budget["batch_size"],

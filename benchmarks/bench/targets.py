@@ -70,7 +70,10 @@ def ablation_target(cells: list[dict], task: str, seeds: list[int]) -> dict:
 
 def ate_target(cells: list[dict], task: str) -> dict:
     """Adaptive temporal ensembling: ≤ 55 % of temporal_ensemble's queries, success within one scene in ten."""
-    target = f"{task}: ATE ≤ {100 * ATE_QUERY_SHARE:.0f} % of temporal_ensemble's queries, success within 10 points"
+    target = (
+        f"{task}: ATE ≤ {100 * ATE_QUERY_SHARE:.0f} % of temporal_ensemble's queries, success within 10 points"
+        " (Mantis-tiny + state)"
+    )
     adaptive = _final(cells, suite="inference", task=task, variant="adaptive")
     ensemble = _final(cells, suite="inference", task=task, variant="temporal_ensemble")
     if not adaptive or not ensemble:
