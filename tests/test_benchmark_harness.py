@@ -256,7 +256,7 @@ def test_tables_are_built_from_the_cell_jsons(tmp_path):
     store_cell(
         tmp_path, out, Cell("inference", Run("mantis_state", "FetchPush-v4", 0), "adaptive"), [70.0], counts
     )
-    store_cell(tmp_path, out, Cell("inference", Run("mantis", "FetchPush-v4", 0), "chunk"), [60.0])
+    store_cell(tmp_path, out, Cell("inference", Run("mantis_state", "FetchPush-v4", 0), "chunk"), [60.0])
 
     report = results.build_report(out.output)
     mantis = next(r for r in report["main"] if r["policy"] == "mantis")
@@ -275,8 +275,8 @@ def test_tables_are_built_from_the_cell_jsons(tmp_path):
     assert "| FetchPush-v4 | 50.0 ± 14.1 | 30.0 |" in markdown
     assert "| FetchPush-v4 | 0.400 (11.0 M) | 0.400 (11.0 M) |" in markdown
     assert "| FetchPush-v4 | no_dvf | 20.0 | 1 |" in markdown
-    assert "| FetchPush-v4 | adaptive | 70.0 | 12.5 | 0.250 |" in markdown
-    assert "| FetchPush-v4 | chunk | 60.0 | – | – |" in markdown
+    assert "| FetchPush-v4 | Mantis-tiny + state | adaptive | 70.0 | 12.5 | 0.250 |" in markdown
+    assert "| FetchPush-v4 | Mantis-tiny + state | chunk | 60.0 | – | – |" in markdown
     assert {p.name for p in plots} == {
         "success_per_task.png",
         "convergence.png",

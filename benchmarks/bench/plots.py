@@ -108,7 +108,7 @@ def _per_task_panels(main: list[dict], title: str, draw, axes_settings: dict, pa
 
 
 def _suite_bars(suite: str, key: str, rows: list[dict], path: Path) -> Path:
-    """Bars of Mantis-tiny's success per variant (ablation) or inference mode (with model queries per episode)."""
+    """Bars of Mantis's success per variant (ablation) or inference mode (with model queries per episode)."""
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(4.5, 3.3))
@@ -123,7 +123,8 @@ def _suite_bars(suite: str, key: str, rows: list[dict], path: Path) -> Path:
                     ha="center",
                     va="bottom",
                 )
-    ax.set(ylabel="success (%)", ylim=(0, 105), title=f"Mantis-tiny: {suite}")
+    checkpoints = " / ".join(dict.fromkeys(POLICY_LABELS[r.get("policy", "mantis")] for r in rows))
+    ax.set(ylabel="success (%)", ylim=(0, 105), title=f"{checkpoints}: {suite}")
     fig.tight_layout()
     return _save(fig, path)
 

@@ -49,7 +49,7 @@ def build_report(output: Path) -> dict:
         "constant_action_error": {c["task"]: c for c in constants},
         "main": _suite_rows(by_suite.get("main", []), ("task", "policy")),
         "ablation": _suite_rows(by_suite.get("ablation", []), ("task", "variant")),
-        "inference": _suite_rows(by_suite.get("inference", []), ("task", "inference_mode")),
+        "inference": _suite_rows(by_suite.get("inference", []), ("task", "policy", "inference_mode")),
         "instructions": _suite_rows(by_suite.get("instructions", []), ("task", "variant", "instruction_set")),
         "language": _suite_rows(
             by_suite.get("language", []), ("task", "policy", "variant", "instruction_set")

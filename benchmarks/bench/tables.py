@@ -191,18 +191,18 @@ def _ablation_section(report: dict) -> list[str]:
 
 
 def _inference_section(report: dict) -> list[str]:
-    """Success and model queries per inference mode of Mantis-tiny."""
+    """Success and model queries per inference mode of the Mantis checkpoint the suite evaluates."""
     if not report["inference"]:
         return []
     lines = [
-        "### Inference modes (Mantis-tiny)",
+        "### Inference modes",
         "",
-        "| task | mode | success % | model queries / episode | queries / step |",
-        "|---|---|---|---|---|",
+        "| task | checkpoint | mode | success % | model queries / episode | queries / step |",
+        "|---|---|---|---|---|---|",
     ]
     for row in sorted(report["inference"], key=lambda r: INFERENCE_MODES.index(r["inference_mode"])):
         lines.append(
-            f"| {row['task']} | {row['inference_mode']} | {_pct(row)} | "
+            f"| {row['task']} | {POLICY_LABELS[row['policy']]} | {row['inference_mode']} | {_pct(row)} | "
             f"{_num(row['inferences_per_episode'], '.1f')} | {_num(row['inferences_per_step'], '.3f')} |"
         )
     lines.append("")
