@@ -11,17 +11,20 @@ instruction set:
 * main: Mantis-tiny, ACT and Diffusion Policy on every Fetch and Meta-World task of the budget and every seed; on
   Fetch the intermediate checkpoints are evaluated too (success vs training step, the paper's Fig. 6);
 * ablation: Mantis vanilla DVF / flawed-DVF (no current-frame skip path) / no DVF on the focus task (Table 2);
-* inference: Mantis chunk / temporal_ensemble / adaptive on the focus task: success and model queries per episode;
+* inference: Mantis-tiny + state chunk / temporal_ensemble / adaptive on the focus task: success and model queries
+  per episode;
 * instructions: Mantis (language-supervised) vs Mantis-LU (not) on the Fetch env's in-distribution vs held-out
   paraphrases (needs --language-data; skipped without it);
+* language: Mantis (supervised by the harness's scene QA of the task), Mantis-LU, ACT and DP on the multi-object
+  tasks, recorded with the `id` instructions, evaluated on `id` / `paraphrase` / `reasoning`, with wrong-object rates;
 * speed: train step time, select_action latency and peak memory of every policy at the benchmark's sizes and at
   LeRobot's default sizes, measured back to back in one run, as ratios to Mantis-tiny.
 
 Every policy trains with `lerobot-train` on the same recorded dataset with the same steps, batch size and seed, and
 is evaluated with `lerobot-eval` (Mantis: `mantis-eval`, lerobot-eval plus inference counts) on the
 same episode seeds (EVAL_SEED onwards; the recordings use seeds 0..). A cell whose result JSON exists is not
-recomputed, and a finished training or evaluation is reused by every cell that needs it, so an interrupted run
-continues where it stopped. Outputs under --output (default
+recomputed, a finished training or evaluation is reused by every cell that needs it, and a training interrupted
+after a checkpoint resumes from it, so an interrupted run continues where it stopped. Outputs under --output (default
 outputs/benchmarks/<budget>): results.md, results.json, plots/*.png, cells/<suite>/*.json (one per cell),
 datasets/, runs/<task>/<policy>-<variant>/seed<k>/ (train log, loss curve, checkpoints, evaluations).
 """
