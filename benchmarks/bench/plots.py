@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from .plan import ABLATIONS, INFERENCE_MODES, LANGUAGE_MODELS, MULTI_OBJECT_SETS, POLICY_LABELS
+from .plan import ABLATIONS, INFERENCE_MODES, LANGUAGE_MODELS, MULTI_OBJECT_SETS, POLICIES, POLICY_LABELS
 from .results import by_task_and_policy
 
 
@@ -17,7 +17,9 @@ def plot_report(report: dict, plots_dir: Path) -> list[Path]:
     written = []
     if report["main"]:
         written.append(_success_per_task(report, plots_dir / "success_per_task.png"))
-        written.append(_convergence(report["main"], plots_dir / "convergence.png"))
+        written.append(
+            _convergence(report["main"], report.get("do_nothing", {}), plots_dir / "convergence.png")
+        )
         written.append(_loss_curves(report["main"], plots_dir / "loss_curves.png"))
     for suite, key, order in (
         ("ablation", "variant", ABLATIONS),
@@ -47,6 +49,7 @@ def _success_per_task(report: dict, path: Path) -> Path:
             width,
             yerr=[r["success_std"] if r else 0 for r in rows],
             label=POLICY_LABELS[policy],
+            color=_colour(policy),
             capsize=3,
         )
     floor = report.get("do_nothing", {})
@@ -62,16 +65,16 @@ def _success_per_task(report: dict, path: Path) -> Path:
     return _save(fig, path)
 
 
-def _convergence(main: list[dict], path: Path) -> Path:
-    """Success vs training step, one panel per task, one line per policy (mean over seeds)."""
+def _convergence(main: list[dict], floor: dict[str, float], path: Path) -> Path:
+    """Success vs training step, one panel per task, one line per policy (mean over seeds), the do-nothing floor
+    dashed."""
 
     def draw(ax, row: dict, policy: str) -> None:
         points = [(p["step"], p["success"]) for p in row["convergence"]]
-        ax.plot(*zip(*points, strict=True), marker="o", label=POLICY_LABELS[policy])
+        ax.plot(*zip(*points, strict=True), marker="o", label=POLICY_LABELS[policy], color=_colour(policy))
 
-    return _per_task_panels(
-        main, "Success vs training step", draw, {"ylabel": "success (%)", "ylim": (-5, 105)}, path
-    )
+    settings = {"ylabel": "success (%)", "ylim": (-5, 105)}
+    return _per_task_panels(main, "Success vs training step", draw, settings, path, floor)
 
 
 def _loss_curves(main: list[dict], path: Path) -> Path:
@@ -82,15 +85,18 @@ def _loss_curves(main: list[dict], path: Path) -> Path:
             if curve:
                 points = [(p["step"], p["loss"]) for p in curve]
                 label = POLICY_LABELS[policy] + (f" s{seed}" if len(row["seeds"]) > 1 else "")
-                ax.plot(*zip(*points, strict=True), label=label)
+                ax.plot(*zip(*points, strict=True), label=label, color=_colour(policy))
 
     return _per_task_panels(
         main, "Training loss", draw, {"ylabel": "loss (own objective)", "yscale": "log"}, path
     )
 
 
-def _per_task_panels(main: list[dict], title: str, draw, axes_settings: dict, path: Path) -> Path:
-    """A figure of one panel per task in which `draw(ax, row, policy)` plots each policy's row."""
+def _per_task_panels(
+    main: list[dict], title: str, draw, axes_settings: dict, path: Path, floor: dict[str, float] | None = None
+) -> Path:
+    """A figure of one panel per task in which `draw(ax, row, policy)` plots each policy's row (and the task's
+    do-nothing `floor` dashed, when given)."""
     import matplotlib.pyplot as plt
 
     tasks, policies, cell = by_task_and_policy(main)
@@ -99,6 +105,8 @@ def _per_task_panels(main: list[dict], title: str, draw, axes_settings: dict, pa
         for policy in policies:
             if (row := cell.get((task, policy))) is not None:
                 draw(ax, row, policy)
+        if floor and task in floor:
+            ax.axhline(floor[task], color="k", linestyle="--", linewidth=1, label="do nothing")
         ax.set(title=task, xlabel="training step")
         ax.set(**axes_settings)
         ax.legend(fontsize=7)
@@ -124,7 +132,8 @@ def _suite_bars(suite: str, key: str, rows: list[dict], path: Path) -> Path:
                     va="bottom",
                 )
     checkpoints = " / ".join(dict.fromkeys(POLICY_LABELS[r.get("policy", "mantis")] for r in rows))
-    ax.set(ylabel="success (%)", ylim=(0, 105), title=f"{checkpoints}: {suite}")
+    top = 115 if suite == "inference" else 105  # room for the query counts above full bars
+    ax.set(ylabel="success (%)", ylim=(0, top), title=f"{checkpoints}: {suite}")
     fig.tight_layout()
     return _save(fig, path)
 
@@ -157,6 +166,11 @@ def _language_sets(rows: list[dict], path: Path) -> Path:
     fig.suptitle("Recorded (id) vs unseen instructions")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def _colour(policy: str) -> str:
+    """The same colour for a policy in every figure."""
+    return f"C{POLICIES.index(policy)}"
 
 
 def _save(fig, path: Path) -> Path:
