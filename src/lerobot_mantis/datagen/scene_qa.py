@@ -166,7 +166,7 @@ def _single_block_scene(env, camera: _SceneCamera, rng: np.random.Generator) -> 
     """One randomised single-block scene: its observation and (kind, question, answer, choices) items."""
     observation, facts = _make_scene(env, camera, rng)
     return observation, [
-        (kind, *QUESTIONS[kind][:1], answer, QUESTIONS[kind][1]) for kind, answer in scene_questions(facts)
+        (kind, QUESTIONS[kind][0], answer, QUESTIONS[kind][1]) for kind, answer in scene_questions(facts)
     ]
 
 
