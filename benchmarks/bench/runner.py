@@ -75,9 +75,10 @@ class Harness(Layout):
         train_dir, last = run_dir / "train", self.checkpoints_dir(run) / "last"
         resumed_from = int(last.resolve().name) if (last / "training_state").is_dir() else None
         if resumed_from is None:
-            shutil.rmtree(
-                train_dir, ignore_errors=True
-            )  # nothing to resume: lerobot-train needs a new folder
+            # Nothing to resume: lerobot-train needs a new folder, and no earlier segment's log belongs to this run.
+            shutil.rmtree(train_dir, ignore_errors=True)
+            for stale in run_dir.glob("train-resumed*.log"):
+                stale.unlink()
             run_dir.mkdir(parents=True, exist_ok=True)
             args = train_args(
                 run.policy,

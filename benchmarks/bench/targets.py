@@ -3,6 +3,8 @@ measured yet (with what is missing). Every verdict compares cells of the same bu
 
 import statistics
 
+from .plan import ABLATIONS
+
 MAIN_MARGIN = {"pixels": 0.0, "state": 0.05}  # Mantis-tiny ≥ ACT (pixels) and ≥ ACT + 5 points (with state)
 ATE_QUERY_SHARE = 0.55  # adaptive's model queries at most this share of temporal_ensemble's ...
 ATE_SUCCESS_TOLERANCE = 0.10  # ... with success within one scene in ten of it
@@ -55,7 +57,7 @@ def ablation_target(cells: list[dict], task: str, seeds: list[int]) -> dict:
     """The paper's Table 2 order, vanilla ≥ flawed-DVF ≥ no-DVF, on the means over the ablation seeds."""
     target = f"{task}: ablation order vanilla ≥ flawed-DVF ≥ no-DVF ({len(seeds)} seeds)"
     means = {}
-    for variant in ("vanilla", "flawed_dvf", "no_dvf"):
+    for variant in ABLATIONS:
         found = _final(cells, suite="ablation", task=task, variant=variant)
         if sorted(c["seed"] for c in found) != sorted(seeds):
             return _missing(target, f"{variant} has {len(found)} of {len(seeds)} seeds")
