@@ -69,10 +69,7 @@ def summary_markdown(summary: dict) -> str:
         "",
         *targets_table(summary["targets"]),
     ]
-    return (
-        "\n".join([head, "", *main_table(summary["cells"]), *(targets if summary.get("targets") else [])])
-        + "\n"
-    )
+    return "\n".join([head, "", *main_table(summary["cells"]), *targets]) + "\n"
 
 
 def replace_block(path: Path, name: str, text: str) -> None:
