@@ -96,35 +96,37 @@ def ate_target(cells: list[dict], task: str) -> dict:
     )
 
 
+def _language_cell(
+    cells: list[dict], task: str, policy: str, variant: str, instruction_set: str
+) -> dict | None:
+    """The final-checkpoint entry of one language cell, or None where it is not measured."""
+    found = _final(
+        cells, suite="language", task=task, policy=policy, variant=variant, instruction_set=instruction_set
+    )
+    return found[0] if found else None
+
+
 def language_targets(cells: list[dict], tasks: list[str]) -> list[dict]:
     """Per multi-object task: the language-supervised Mantis's floors per instruction set, its lift over Mantis-LU
     on the unseen sets, and ACT / DP at the wrong-object chance level."""
     verdicts = []
     for task in tasks:
-
-        def success(
-            variant: str, instruction_set: str, policy: str = "mantis_tiny", task: str = task
-        ) -> dict | None:
-            found = _final(
-                cells,
-                suite="language",
-                task=task,
-                policy=policy,
-                variant=variant,
-                instruction_set=instruction_set,
-            )
-            return found[0] if found else None
-
         for instruction_set, floor in LANGUAGE_FLOORS.items():
             target = f"{task}: Mantis ≥ {100 * floor:.0f} % on `{instruction_set}`"
-            cell = success("language_supervised", instruction_set)
+            cell = _language_cell(cells, task, "mantis_tiny", "language_supervised", instruction_set)
             if cell is None:
                 verdicts.append(_missing(target, "the language-supervised cell"))
                 continue
             gap = cell["success"] - floor
             verdicts.append(_verdict(target, _pct(cell["success"]), gap >= 0, f"{100 * gap:+.1f} points"))
         target = f"{task}: language supervision lifts `paraphrase` and `reasoning` over Mantis-LU"
-        pairs = [(success("language_supervised", s), success("lu", s)) for s in UNSEEN_SETS]
+        pairs = [
+            (
+                _language_cell(cells, task, "mantis_tiny", "language_supervised", s),
+                _language_cell(cells, task, "mantis_tiny", "lu", s),
+            )
+            for s in UNSEEN_SETS
+        ]
         if any(a is None or b is None for a, b in pairs):
             verdicts.append(_missing(target, "Mantis and Mantis-LU on both unseen sets"))
         else:
@@ -136,7 +138,9 @@ def language_targets(cells: list[dict], tasks: list[str]) -> list[dict]:
             gap = ", ".join(f"{100 * lift:+.1f}" for lift in lifts)
             verdicts.append(_verdict(target, measured, all(lift > 0 for lift in lifts), gap))
         for policy in ("act", "diffusion"):
-            verdicts.append(_wrong_object_target(task, policy, success("state", "id", policy)))
+            verdicts.append(
+                _wrong_object_target(task, policy, _language_cell(cells, task, policy, "state", "id"))
+            )
     return verdicts
 
 
