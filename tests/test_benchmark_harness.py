@@ -548,3 +548,35 @@ def test_targets_are_judged_from_the_summary():
     assert act["status"] == "met" and "66.7 % wrong" in act["measured"]  # 40 wrong of 60 attempts
     diffusion = verdicts[f"{zones}: diffusion moves the wrong block at chance (66.7 % of its attempts)"]
     assert diffusion["status"] == "not met" and diffusion["measured"] == "no block moved in any episode"
+
+
+def test_the_ablation_verdict_carries_the_variants_held_out_action_error():
+    from bench.targets import ablation_target
+
+    cells = [
+        _entry("ablation", "mantis_tiny", variant, 0.067, seed=seed)
+        for variant in ("vanilla", "flawed_dvf", "no_dvf")
+        for seed in range(3)
+    ]
+
+    def error_row(variant, mse, seeds=3, use_state=False):
+        return {
+            "task": "FetchPickAndPlace-v4",
+            "policy": "mantis_tiny",
+            "variant": variant,
+            "use_state": use_state,
+            "action_mse": mse,
+            "std": 0.001,
+            "seeds": seeds,
+        }
+
+    errors = [error_row("vanilla", 0.05), error_row("flawed_dvf", 0.09), error_row("no_dvf", 0.07)]
+    errors.append(
+        error_row("vanilla", 0.001, seeds=1, use_state=True)
+    )  # the +state main run: not an ablation row
+    verdict = ablation_target(cells, "FetchPickAndPlace-v4", [0, 1, 2], errors)
+    assert verdict["status"] == "met"  # ties at the floor keep the order on success ...
+    assert "vanilla 0.0500 ± 0.0010, flawed_dvf 0.0900 ± 0.0010, no_dvf 0.0700" in verdict["measured"]
+    assert "(does not keep the order)" in verdict["measured"]  # ... the finer signal says flawed < none
+    errors[2] = error_row("no_dvf", 0.07, seeds=2)
+    assert "action MSE" not in ablation_target(cells, "FetchPickAndPlace-v4", [0, 1, 2], errors)["measured"]

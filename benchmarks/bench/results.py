@@ -44,7 +44,7 @@ def build_report(output: Path) -> dict:
     return {
         "budget": read_json(output / "budget.json"),
         "do_nothing": {b["task"]: b["success"] for b in baselines},
-        "action_error": _action_error_rows(output),
+        "action_error": action_error_rows(output),
         "final": _final_rows(output),
         "constant_action_error": {c["task"]: c for c in constants},
         "main": _suite_rows(by_suite.get("main", []), ("task", "policy")),
@@ -95,7 +95,7 @@ def _suite_rows(cells: list[dict], keys: tuple[str, ...]) -> list[dict]:
     return rows
 
 
-def _action_error_rows(output: Path) -> list[dict]:
+def action_error_rows(output: Path) -> list[dict]:
     """Held-out action error per (task, policy, variant): mean and std over the seeds that have one."""
     groups: dict[tuple, list[float]] = {}
     for path in sorted((output / "action_error").glob("*.json")):

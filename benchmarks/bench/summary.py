@@ -5,6 +5,7 @@ repository (with the plots); the READMEs' result tables are rendered from it."""
 import json
 from pathlib import Path
 
+from .results import action_error_rows
 from .store import read_json
 from .targets import judge_targets
 
@@ -78,5 +79,14 @@ def build_summary(output: Path) -> dict:
         floor = read_json(output / "baselines" / f"do_nothing-{cell['task']}.json")
         entries += cell_entries(cell, budget, floor["success"] / 100 if floor else None)
         machines.append(machine_line(cell["machine"]))
-    summary = {"budget": budget, "machine": "; ".join(dict.fromkeys(machines)), "cells": entries}
+    action_errors = [
+        row | {"policy": SUMMARY_POLICIES[row["policy"]], "use_state": row["policy"] != "mantis"}
+        for row in action_error_rows(output)
+    ]
+    summary = {
+        "budget": budget,
+        "machine": "; ".join(dict.fromkeys(machines)),
+        "cells": entries,
+        "action_error": action_errors,
+    }
     return summary | {"targets": judge_targets(summary)}

@@ -1,9 +1,8 @@
 """The standard budget's targets, each judged from `summary.json`: met, not met (with the measured gap) or not
 measured yet (with what is missing). Every verdict compares cells of the same budget, task and scenes."""
 
-import statistics
-
 from .plan import ABLATIONS
+from .results import mean_std
 
 MAIN_MARGIN = {"pixels": 0.0, "state": 0.05}  # Mantis-tiny ≥ ACT (pixels) and ≥ ACT + 5 points (with state)
 ATE_QUERY_SHARE = 0.55  # adaptive's model queries at most this share of temporal_ensemble's ...
@@ -53,21 +52,37 @@ def main_targets(cells: list[dict], tasks: list[str]) -> list[dict]:
     return verdicts
 
 
-def ablation_target(cells: list[dict], task: str, seeds: list[int]) -> dict:
-    """The paper's Table 2 order, vanilla ≥ flawed-DVF ≥ no-DVF, on the means over the ablation seeds."""
+def ablation_target(cells: list[dict], task: str, seeds: list[int], action_errors: list[dict]) -> dict:
+    """The paper's Table 2 order, vanilla ≥ flawed-DVF ≥ no-DVF, on the means over the ablation seeds; the
+    held-out action error of the variants goes next to it, the finer signal where success sits at the floor."""
     target = f"{task}: ablation order vanilla ≥ flawed-DVF ≥ no-DVF ({len(seeds)} seeds)"
     means = {}
     for variant in ABLATIONS:
         found = _final(cells, suite="ablation", task=task, variant=variant)
         if sorted(c["seed"] for c in found) != sorted(seeds):
             return _missing(target, f"{variant} has {len(found)} of {len(seeds)} seeds")
-        values = [c["success"] for c in found]
-        means[variant] = (statistics.mean(values), statistics.stdev(values) if len(values) > 1 else 0.0)
+        means[variant] = mean_std([c["success"] for c in found])
     measured = ", ".join(f"{v} {_pct(m)} ± {100 * s:.1f}" for v, (m, s) in means.items())
     order = [m for m, _ in means.values()]
     met = order[0] >= order[1] >= order[2]
     gap = f"vanilla − flawed {100 * (order[0] - order[1]):+.1f}, flawed − none {100 * (order[1] - order[2]):+.1f}"
-    return _verdict(target, measured, met, gap)
+    return _verdict(target, measured + _ablation_action_errors(action_errors, task, len(seeds)), met, gap)
+
+
+def _ablation_action_errors(action_errors: list[dict], task: str, n_seeds: int) -> str:
+    """'; held-out action MSE ...' for the ablation variants with every seed measured, and whether it keeps the
+    paper's order (lower error first), or '' where a variant lacks seeds."""
+    rows = {
+        r["variant"]: r
+        for r in action_errors
+        if r["task"] == task and r["policy"] == "mantis_tiny" and not r["use_state"]
+    }
+    if any(v not in rows or rows[v]["seeds"] != n_seeds for v in ABLATIONS):
+        return ""
+    errors = [rows[v]["action_mse"] for v in ABLATIONS]
+    kept = "keeps" if errors[0] <= errors[1] <= errors[2] else "does not keep"
+    listed = ", ".join(f"{v} {rows[v]['action_mse']:.4f} ± {rows[v]['std']:.4f}" for v in ABLATIONS)
+    return f"; held-out action MSE {listed} ({kept} the order)"
 
 
 def ate_target(cells: list[dict], task: str) -> dict:
@@ -163,7 +178,9 @@ def judge_targets(summary: dict) -> list[dict]:
     budget, cells = summary["budget"], summary["cells"]
     return [
         *main_targets(cells, list(budget["fetch_tasks"])),
-        ablation_target(cells, budget["focus_task"], list(budget["ablation_seeds"])),
+        ablation_target(
+            cells, budget["focus_task"], list(budget["ablation_seeds"]), summary.get("action_error", [])
+        ),
         ate_target(cells, budget["focus_task"]),
         *language_targets(cells, list(budget.get("language_tasks") or [])),
     ]
