@@ -187,9 +187,25 @@ def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
         "success": 10.0,
     }
     store.write_json(out.output / "baselines" / "do_nothing-FetchPush-v4.json", floor)
+    held_out = {"task": "FetchPush-v4", "policy": "act", "variant": "vanilla", "seed": 0, "action_mse": 0.01}
+    store.write_json(
+        store.action_error_path(out.output, Run("act", "FetchPush-v4", 0)),
+        held_out | {"select_action_ms": 42.0},
+    )
 
     cli.write_report(out.output)
     summary = json.loads((out.output / "summary.json").read_text())
+    assert summary["action_error"] == [
+        {
+            "task": "FetchPush-v4",
+            "policy": "act",
+            "variant": "vanilla",
+            "action_mse": 0.01,
+            "std": 0.0,
+            "seeds": 1,
+            "use_state": True,
+        }
+    ]
     assert summary["budget"]["steps"] == SMOKE.steps and "cores" in summary["machine"]
     rows = {(c["policy"], c["variant"], c["steps"]): c for c in summary["cells"]}
     assert len(summary["cells"]) == 7  # three main cells at two checkpoints, one inference cell
@@ -205,6 +221,9 @@ def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
         True,
     ]
     assert rows[("act", "state", 10)]["train_s_per_step"] == pytest.approx(0.4)
+    assert rows[("act", "state", 10)]["select_action_ms"] == 42.0  # the final checkpoint's held-out pass
+    assert rows[("act", "state", 5)]["select_action_ms"] is None
+    assert rows[("mantis_tiny", "pixels", 10)]["select_action_ms"] is None  # no held-out pass for it
     readme = tmp_path / "README.md"
     readme.write_text("intro\n<!-- results:smoke:start -->\nold\n<!-- results:smoke:end -->\nrest\n")
     published = publish.publish_report(out.output, tmp_path / "published", (readme,))
@@ -213,6 +232,8 @@ def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
     assert "old" not in text and text.startswith("intro\n") and text.endswith("rest\n")
     assert "| task | step | Mantis-tiny (pixels) | Mantis-tiny + state | ACT | do nothing |" in text
     assert "| FetchPush-v4 | 10 | 40.0 | 90.0 | 60.0 | 10.0 |" in text
+    act_cost = next(line for line in text.splitlines() if line.startswith("| FetchPush-v4 | ACT |"))
+    assert act_cost.startswith("| FetchPush-v4 | ACT | 60.0 |") and act_cost.endswith("| 0.40 | 42 |")
     with pytest.raises(ValueError, match="results:smoke:start"):
         publish.replace_block(tmp_path / "published" / "results.md", "smoke", "x")
 
@@ -419,6 +440,7 @@ def test_harness_end_to_end_on_a_micro_budget(tmp_path):
     error = json.loads(error_path.read_text())
     assert error["policy"] == "mantis" and error["frames"] == tasks.HELD_OUT_EPISODES * 50
     assert 0.0 < error["action_mse"] < 4.0  # actions live in [-1, 1]
+    assert error["select_action_ms"] > 0.0 and error["torch_threads"] >= 1
     assert f"| FetchReach-v4 | Mantis-tiny | vanilla | {error['action_mse']:.4f} | 1 |" in markdown
     constant = json.loads((output / "baselines" / "constant_actions-FetchReach-v4.json").read_text())
     assert 0.0 < constant["training_mean_action_mse"] and 0.0 < constant["zero_action_mse"] <= 1.0

@@ -78,7 +78,8 @@ def held_out_action_error(checkpoint: Path, dataset_root: Path) -> dict:
     """Mean squared error between a checkpoint's first predicted action, clipped to Fetch's action space [-1, 1] as
     the env executes it, and the expert's, over every frame of the held-out expert episodes at `dataset_root`: a
     learning signal comparable across policies (each un-normalises its own way) that still moves while success sits
-    at the do-nothing floor."""
+    at the do-nothing floor. Each of those frames is a fresh model query, so the same pass times `select_action`
+    (median ms, at this process's torch threads)."""
     import torch
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets import LeRobotDataset
@@ -91,15 +92,25 @@ def held_out_action_error(checkpoint: Path, dataset_root: Path) -> dict:
     preprocessor, postprocessor = make_pre_post_processors(config, pretrained_path=str(checkpoint))
     dataset = LeRobotDataset(f"local/{dataset_root.name}", root=dataset_root)
     keys = [k for k in dataset.features if k.startswith("observation.")]
-    errors = []
+    errors, latencies = [], []
     with torch.no_grad():
-        for index in range(len(dataset)):
+        for index in tqdm(range(len(dataset)), desc="held-out frames", leave=False):
             frame = dataset[index]
             policy.reset()  # a fresh query: the first action of a new chunk
             batch = preprocessor({k: frame[k] for k in keys} | {"task": frame["task"]})
-            action = postprocessor(policy.select_action(batch)).clamp(-1.0, 1.0)
+            start = time.perf_counter()
+            predicted = policy.select_action(batch)
+            latencies.append(time.perf_counter() - start)
+            action = postprocessor(predicted).clamp(-1.0, 1.0)
             errors.append(torch.mean((action[0] - frame[ACTION]) ** 2).item())
-    return {"action_mse": statistics.mean(errors), "frames": len(errors), "episodes": dataset.num_episodes}
+    return {
+        "action_mse": statistics.mean(errors),
+        "frames": len(errors),
+        "episodes": dataset.num_episodes,
+        "select_action_ms": 1e3 * statistics.median(latencies),
+        "torch_threads": torch.get_num_threads(),
+        "load_average": os.getloadavg()[0],  # other work on the box slows the queries
+    }
 
 
 def constant_action_errors(dataset_root: Path, train_root: Path) -> dict:

@@ -54,6 +54,43 @@ def main_table(cells: list[dict]) -> list[str]:
     return lines
 
 
+def cost_table(cells: list[dict]) -> list[str]:
+    """Per Fetch task and main-suite policy at the final checkpoint: success next to what it cost, the train step
+    time from the run's log and one `select_action` model query from the held-out pass."""
+    main = [c for c in cells if c["suite"] == "main"]
+    if not main:
+        return []
+    lines = [
+        "",
+        "Cost of the final checkpoints (train step from the lerobot-train log; one `select_action` model query, "
+        "median over the held-out expert frames, at the harness's torch threads):",
+        "",
+        "| task | policy | success % | last-step success % | train s/step | select_action ms |",
+        "|---|---|---|---|---|---|",
+    ]
+    for task in dict.fromkeys(c["task"] for c in main):
+        final = max(c["steps"] for c in main if c["task"] == task)
+        for column in MAIN_COLUMNS:
+            found = [
+                c
+                for c in main
+                if (c["task"], c["steps"], c["policy"], c["variant"]) == (task, final, *column)
+            ]
+            if not found:
+                continue
+            cell = found[0]
+            lines.append(
+                f"| {task} | {COLUMN_LABELS[column]} | {_percent([cell['success']])} | "
+                f"{_number(cell['success_last_step'], 100, '.1f')} | {_number(cell['train_s_per_step'], 1, '.2f')} | "
+                f"{_number(cell.get('select_action_ms'), 1, '.0f')} |"
+            )
+    return lines
+
+
+def _number(value: float | None, scale: float, spec: str) -> str:
+    return "–" if value is None else format(scale * value, spec)
+
+
 def summary_markdown(summary: dict) -> str:
     """The README block of one budget: where it was measured, the main table, then the verdict on every target."""
     budget = summary["budget"]
@@ -69,7 +106,9 @@ def summary_markdown(summary: dict) -> str:
         "",
         *targets_table(summary["targets"]),
     ]
-    return "\n".join([head, "", *main_table(summary["cells"]), *targets]) + "\n"
+    return (
+        "\n".join([head, "", *main_table(summary["cells"]), *cost_table(summary["cells"]), *targets]) + "\n"
+    )
 
 
 def replace_block(path: Path, name: str, text: str) -> None:

@@ -17,7 +17,7 @@ from lerobot_mantis.envs import MULTI_OBJECT_TASKS
 from .commands import eval_command, loss_plot, read_eval, summarize_train_log, timed_run
 from .measures import cell_result, constant_action_errors, do_nothing_success, held_out_action_error
 from .plan import EVAL_SEED, POLICY_ARGS, Cell, Run, eval_args, train_args
-from .store import Layout, exclusive, machine_info, read_json, write_json
+from .store import Layout, action_error_path, exclusive, machine_info, read_json, write_json
 from .tasks import generate_task_scene_qa, is_metaworld, record_demonstrations, record_held_out
 
 # One lerobot-eval on Meta-World (5 envs × 500 steps of 480² frames) peaks at ≈ 6 GB of RSS for each of the
@@ -214,7 +214,7 @@ class Harness(Layout):
     def action_error(self, run: Run) -> dict:
         """Held-out action error of the run's final checkpoint on a Fetch task, computed once."""
         root = self.held_out_dataset(run.task)
-        path = self.output / "action_error" / f"{run.task}__{run.name}__seed{run.seed}.json"
+        path = action_error_path(self.output, run)
         if (result := read_json(path)) is not None:
             return result
         tqdm.write(f"held-out action error of {run.task} {run.name} seed {run.seed}")

@@ -42,6 +42,11 @@ def write_json(path: Path, data: dict) -> None:
     tmp.replace(path)
 
 
+def action_error_path(output: Path, run: Run) -> Path:
+    """The held-out action error (and select_action latency) of a run's final checkpoint."""
+    return output / "action_error" / f"{run.task}__{run.name}__seed{run.seed}.json"
+
+
 def machine_info() -> dict:
     """What the numbers were measured on; the load average matters on a shared machine."""
     import torch

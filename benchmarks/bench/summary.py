@@ -5,8 +5,9 @@ repository (with the plots); the READMEs' result tables are rendered from it."""
 import json
 from pathlib import Path
 
+from .plan import Run
 from .results import action_error_rows
-from .store import read_json
+from .store import action_error_path, read_json
 from .targets import judge_targets
 
 SUMMARY_POLICIES = {
@@ -35,8 +36,9 @@ def _fraction(percent: float | None) -> float | None:
     return None if percent is None else percent / 100
 
 
-def cell_entries(cell: dict, budget: dict, floor: float | None) -> list[dict]:
-    """One summary entry per evaluated checkpoint of a cell JSON (success as a fraction)."""
+def cell_entries(cell: dict, budget: dict, floor: float | None, select_action_ms: float | None) -> list[dict]:
+    """One summary entry per evaluated checkpoint of a cell JSON (success as a fraction); the final checkpoint's
+    `select_action` latency where the held-out pass timed it."""
     base = {
         "suite": cell["suite"],
         "task": cell["task"],
@@ -60,6 +62,7 @@ def cell_entries(cell: dict, budget: dict, floor: float | None) -> list[dict]:
             "success_last_step": _fraction(point.get("success_last_step")),  # None where it was not measured
             "queries_per_episode": cell["inferences_per_episode"] if point["step"] == final_step else None,
             "wrong_object": _fraction(cell.get("wrong_object")) if point["step"] == final_step else None,
+            "select_action_ms": select_action_ms if point["step"] == final_step else None,
         }
         for point in cell["convergence"]
     ]
@@ -77,7 +80,11 @@ def build_summary(output: Path) -> dict:
     for path in sorted(p for p in (output / "cells").glob("*/*.json") if p.parent.name != "speed"):
         cell = json.loads(path.read_text())
         floor = read_json(output / "baselines" / f"do_nothing-{cell['task']}.json")
-        entries += cell_entries(cell, budget, floor["success"] / 100 if floor else None)
+        run = Run(cell["policy"], cell["task"], cell["seed"], cell["variant"])
+        held_out = read_json(action_error_path(output, run)) or {}
+        entries += cell_entries(
+            cell, budget, floor["success"] / 100 if floor else None, held_out.get("select_action_ms")
+        )
         machines.append(machine_line(cell["machine"]))
     action_errors = [
         row | {"policy": SUMMARY_POLICIES[row["policy"]], "use_state": row["policy"] != "mantis"}
