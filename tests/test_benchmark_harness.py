@@ -576,8 +576,8 @@ def test_the_ablation_verdict_carries_the_variants_held_out_action_error():
     from bench.targets import ablation_target
 
     cells = [
-        _entry("ablation", "mantis_tiny", variant, 0.067, seed=seed)
-        for variant in ("vanilla", "flawed_dvf", "no_dvf")
+        _entry("ablation", "mantis_tiny", variant, success, seed=seed)
+        for variant, success in (("vanilla", 0.3), ("flawed_dvf", 0.2), ("no_dvf", 0.2))
         for seed in range(3)
     ]
 
@@ -597,8 +597,11 @@ def test_the_ablation_verdict_carries_the_variants_held_out_action_error():
         error_row("vanilla", 0.001, seeds=1, use_state=True)
     )  # the +state main run: not an ablation row
     verdict = ablation_target(cells, "FetchPickAndPlace-v4", [0, 1, 2], errors)
-    assert verdict["status"] == "met"  # ties at the floor keep the order on success ...
+    assert verdict["status"] == "met"  # the order holds on success ...
     assert "vanilla 0.0500 ± 0.0010, flawed_dvf 0.0900 ± 0.0010, no_dvf 0.0700" in verdict["measured"]
     assert "(does not keep the order)" in verdict["measured"]  # ... the finer signal says flawed < none
     errors[2] = error_row("no_dvf", 0.07, seeds=2)
     assert "action MSE" not in ablation_target(cells, "FetchPickAndPlace-v4", [0, 1, 2], errors)["measured"]
+    at_floor = [c | {"success": 0.067, "floor": 0.067} for c in cells]
+    tie = ablation_target(at_floor, "FetchPickAndPlace-v4", [0, 1, 2], errors)
+    assert (tie["status"], tie["gap"]) == ("not met", "every variant at the do-nothing floor (6.7 %)")

@@ -63,10 +63,16 @@ def ablation_target(cells: list[dict], task: str, seeds: list[int], action_error
             return _missing(target, f"{variant} has {len(found)} of {len(seeds)} seeds")
         means[variant] = mean_std([c["success"] for c in found])
     measured = ", ".join(f"{v} {_pct(m)} ± {100 * s:.1f}" for v, (m, s) in means.items())
+    measured += _ablation_action_errors(action_errors, task, len(seeds))
     order = [m for m, _ in means.values()]
+    floor = max(
+        (c["floor"] for c in cells if c["suite"] == "ablation" and c.get("floor") is not None), default=None
+    )
+    if floor is not None and max(order) <= floor + 1e-9:  # a tie at the floor shows no order at all
+        return _verdict(target, measured, False, f"every variant at the do-nothing floor ({_pct(floor)})")
     met = order[0] >= order[1] >= order[2]
     gap = f"vanilla − flawed {100 * (order[0] - order[1]):+.1f}, flawed − none {100 * (order[1] - order[2]):+.1f}"
-    return _verdict(target, measured + _ablation_action_errors(action_errors, task, len(seeds)), met, gap)
+    return _verdict(target, measured, met, gap)
 
 
 def _ablation_action_errors(action_errors: list[dict], task: str, n_seeds: int) -> str:
