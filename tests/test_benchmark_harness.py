@@ -441,6 +441,10 @@ def test_harness_end_to_end_on_a_micro_budget(tmp_path):
     assert error["policy"] == "mantis" and error["frames"] == tasks.HELD_OUT_EPISODES * 50
     assert 0.0 < error["action_mse"] < 4.0  # actions live in [-1, 1]
     assert error["select_action_ms"] > 0.0 and error["torch_threads"] >= 1
+    harness = Harness(output, dataclasses.replace(SMOKE, steps=2))
+    checkpoint = harness.checkpoint(Run("mantis", "FetchReach-v4", 0), 2)
+    again = measures.held_out_action_error(checkpoint, output / "datasets" / "FetchReach-v4-heldout")
+    assert again["action_mse"] == error["action_mse"]  # a fixed noise seed: the diffusion head repeats itself
     assert f"| FetchReach-v4 | Mantis-tiny | vanilla | {error['action_mse']:.4f} | 1 |" in markdown
     constant = json.loads((output / "baselines" / "constant_actions-FetchReach-v4.json").read_text())
     assert 0.0 < constant["training_mean_action_mse"] and 0.0 < constant["zero_action_mse"] <= 1.0

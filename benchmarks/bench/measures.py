@@ -79,7 +79,8 @@ def held_out_action_error(checkpoint: Path, dataset_root: Path) -> dict:
     the env executes it, and the expert's, over every frame of the held-out expert episodes at `dataset_root`: a
     learning signal comparable across policies (each un-normalises its own way) that still moves while success sits
     at the do-nothing floor. Each of those frames is a fresh model query, so the same pass times `select_action`
-    (median ms, at this process's torch threads)."""
+    (median ms), at the CLIs' torch threads (OMP_NUM_THREADS) and from a fixed noise seed, so that a diffusion
+    head's error does not move between two passes over the same checkpoint."""
     import torch
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.datasets import LeRobotDataset
@@ -93,7 +94,9 @@ def held_out_action_error(checkpoint: Path, dataset_root: Path) -> dict:
     dataset = LeRobotDataset(f"local/{dataset_root.name}", root=dataset_root)
     keys = [k for k in dataset.features if k.startswith("observation.")]
     errors, latencies = [], []
-    with torch.no_grad():
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", torch.get_num_threads())))
+    with torch.no_grad(), torch.random.fork_rng():
+        torch.manual_seed(0)
         for index in tqdm(range(len(dataset)), desc="held-out frames", leave=False):
             frame = dataset[index]
             policy.reset()  # a fresh query: the first action of a new chunk
