@@ -151,7 +151,10 @@ def _language_sets(rows: list[dict], path: Path) -> Path:
         for i, model in enumerate(models):
             xs = [s + (i - (len(models) - 1) / 2) * width for s in range(len(MULTI_OBJECT_SETS))]
             found = [cell.get((task, *model, s)) for s in MULTI_OBJECT_SETS]
-            ax.bar(xs, [r["success"] if r else 0 for r in found], width, label=LANGUAGE_MODELS[model])
+            bars = ax.bar(xs, [r["success"] if r else 0 for r in found], width, label=LANGUAGE_MODELS[model])
+            ax.bar_label(
+                bars, [f"{r['success']:.0f}" if r else "" for r in found], fontsize=7
+            )  # 0 % shows too
             marks = [
                 (x, r["wrong_object"])
                 for x, r in zip(xs, found, strict=True)

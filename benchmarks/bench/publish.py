@@ -63,7 +63,7 @@ def cost_table(cells: list[dict]) -> list[str]:
     lines = [
         "",
         "Cost of the final checkpoints (train step from the lerobot-train log; one `select_action` model query, "
-        "median over the held-out expert frames, at the harness's torch threads):",
+        "median over the held-out expert frames, at the CLIs' torch threads, `--threads`):",
         "",
         "| task | policy | success % | last-step success % | train s/step | select_action ms |",
         "|---|---|---|---|---|---|",
