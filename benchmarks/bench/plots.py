@@ -152,9 +152,8 @@ def _language_sets(rows: list[dict], path: Path) -> Path:
             xs = [s + (i - (len(models) - 1) / 2) * width for s in range(len(MULTI_OBJECT_SETS))]
             found = [cell.get((task, *model, s)) for s in MULTI_OBJECT_SETS]
             bars = ax.bar(xs, [r["success"] if r else 0 for r in found], width, label=LANGUAGE_MODELS[model])
-            ax.bar_label(
-                bars, [f"{r['success']:.0f}" if r else "" for r in found], fontsize=7
-            )  # 0 % shows too
+            # Values on the bars, so that a 0 % bar reads as measured, not as missing.
+            ax.bar_label(bars, [f"{r['success']:.0f}" if r else "" for r in found], fontsize=7)
             marks = [
                 (x, r["wrong_object"])
                 for x, r in zip(xs, found, strict=True)

@@ -71,14 +71,10 @@ def cost_table(cells: list[dict]) -> list[str]:
     for task in dict.fromkeys(c["task"] for c in main):
         final = max(c["steps"] for c in main if c["task"] == task)
         for column in MAIN_COLUMNS:
-            found = [
-                c
-                for c in main
-                if (c["task"], c["steps"], c["policy"], c["variant"]) == (task, final, *column)
-            ]
-            if not found:
+            key = (task, final, *column)
+            cell = next((c for c in main if (c["task"], c["steps"], c["policy"], c["variant"]) == key), None)
+            if cell is None:
                 continue
-            cell = found[0]
             lines.append(
                 f"| {task} | {COLUMN_LABELS[column]} | {_percent([cell['success']])} | "
                 f"{_number(cell['success_last_step'], 100, '.1f')} | {_number(cell['train_s_per_step'], 1, '.2f')} | "

@@ -18,6 +18,11 @@ SUMMARY_POLICIES = {
 }
 
 
+def reads_state(policy: str) -> bool:
+    """Whether a harness policy reads the robot state: ACT and DP always do, Mantis-tiny with +state."""
+    return policy != "mantis"
+
+
 def summary_variant(cell: dict) -> str:
     """The schema's variant of a cell: what Mantis sees in the main suite, the DVF variant in the ablation, the
     inference mode, or the language supervision."""
@@ -44,8 +49,7 @@ def cell_entries(cell: dict, budget: dict, floor: float | None, select_action_ms
         "task": cell["task"],
         "policy": SUMMARY_POLICIES[cell["policy"]],
         "variant": summary_variant(cell),
-        "use_state": cell["policy"]
-        != "mantis",  # ACT and DP always read the robot state; Mantis-tiny with +state
+        "use_state": reads_state(cell["policy"]),
         "instruction_set": cell["instruction_set"],
         "seed": cell["seed"],
         "batch_size": budget["batch_size"],
@@ -87,7 +91,7 @@ def build_summary(output: Path) -> dict:
         )
         machines.append(machine_line(cell["machine"]))
     action_errors = [
-        row | {"policy": SUMMARY_POLICIES[row["policy"]], "use_state": row["policy"] != "mantis"}
+        row | {"policy": SUMMARY_POLICIES[row["policy"]], "use_state": reads_state(row["policy"])}
         for row in action_error_rows(output)
     ]
     summary = {
