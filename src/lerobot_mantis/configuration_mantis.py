@@ -190,6 +190,21 @@ class MantisConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        self._validate_inference()
+        self._validate_action_paths()
+        if self.dtype not in DTYPES:
+            raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}.")
+        if not 1 <= self.gap <= self.max_gap:
+            raise ValueError(
+                f"The foresight gap ({self.gap}) must lie in 1..max_gap ({self.max_gap}): "
+                "set --policy.foresight_gap or --policy.max_gap."
+            )
+        if self.vlm_name is None and self.vlm_config is None:
+            raise ValueError("Set either --policy.vlm_name (pretrained backbone) or --policy.vlm_config.")
+        self._validate_stage()
+
+    def _validate_inference(self) -> None:
+        """Chunk execution, ATE and guidance options in range."""
         if self.n_action_steps > self.chunk_size:
             raise ValueError(
                 f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size}): "
@@ -221,6 +236,9 @@ class MantisConfig(PreTrainedConfig):
                 "--policy.ate_attention_layers must be a non-empty list of distinct backbone layer indices >= 0, "
                 f"or null for all layers; got {self.ate_attention_layers}."
             )
+
+    def _validate_action_paths(self) -> None:
+        """The action head's opt-in paths (instruction, state tokens, wrist skip) consistent with each other."""
         if self.action_instruction_tokens < 0:
             raise ValueError(
                 f"--policy.action_instruction_tokens must be >= 0 (0 turns it off), got {self.action_instruction_tokens}."
@@ -247,16 +265,6 @@ class MantisConfig(PreTrainedConfig):
                 "--policy.action_wrist_skip extends the visual skip path: set --policy.action_visual_skip=true "
                 "(or turn action_wrist_skip off)."
             )
-        if self.dtype not in DTYPES:
-            raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}.")
-        if not 1 <= self.gap <= self.max_gap:
-            raise ValueError(
-                f"The foresight gap ({self.gap}) must lie in 1..max_gap ({self.max_gap}): "
-                "set --policy.foresight_gap or --policy.max_gap."
-            )
-        if self.vlm_name is None and self.vlm_config is None:
-            raise ValueError("Set either --policy.vlm_name (pretrained backbone) or --policy.vlm_config.")
-        self._validate_stage()
 
     def _validate_stage(self) -> None:
         stage = get_stage(self.training_stage)

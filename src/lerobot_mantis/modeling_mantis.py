@@ -55,6 +55,20 @@ def _select_envs(batch: dict, envs: Tensor) -> dict:
     return selected
 
 
+def _check_task(batch: dict) -> None:
+    """The batch carries a non-empty instruction per sample."""
+    tasks = batch.get("task")
+    if (
+        tasks is None
+        or (isinstance(tasks, str) and not tasks.strip())
+        or (not isinstance(tasks, str) and not all(isinstance(t, str) and t.strip() for t in tasks))
+    ):
+        raise ValueError(
+            "Mantis is language-conditioned but batch['task'] is missing or empty. Datasets need a task string "
+            "per frame; envs must expose a non-empty `task_description`."
+        )
+
+
 class MantisPolicy(PreTrainedPolicy):
     """Mantis VLA (CVPR 2026, "Disentangled Visual Foresight") as a LeRobot policy."""
 
@@ -185,6 +199,24 @@ class MantisPolicy(PreTrainedPolicy):
 
     def _validate_batch(self, batch: dict, training: bool) -> None:
         """Fail early, naming the key and the fix, on inputs the model cannot use."""
+        self._check_cameras(batch)
+        _check_task(batch)
+        self._check_values(batch)
+        if self.config.use_state:
+            state = batch.get(OBS_STATE)
+            check_state_size(None if state is None else state.shape[-1], self.config.state_dim, "batch")
+        if training:
+            if ACTION not in batch or batch[ACTION] is None:
+                raise KeyError(f"Training needs batch['{ACTION}'].")
+            if batch[ACTION].shape[-1] != self.config.action_dim:
+                raise ValueError(
+                    f"batch['{ACTION}'] has dimension {batch[ACTION].shape[-1]} but the policy was built for "
+                    f"{self.config.action_dim} (its '{ACTION}' output feature). Use a dataset with the same action "
+                    "space or start a new policy on this one."
+                )
+
+    def _check_cameras(self, batch: dict) -> None:
+        """Every camera the policy reads is in the batch at its input feature's size."""
         primary, wrist = self.config.camera_keys
         for key in filter(None, (primary, wrist)):
             if key not in batch:
@@ -201,17 +233,10 @@ class MantisPolicy(PreTrainedPolicy):
                     "(its input feature). Render/record at that size (e.g. --env.front_size/--env.wrist_size) "
                     "or train a policy on this resolution."
                 )
-        tasks = batch.get("task")
-        if (
-            tasks is None
-            or (isinstance(tasks, str) and not tasks.strip())
-            or (not isinstance(tasks, str) and not all(isinstance(t, str) and t.strip() for t in tasks))
-        ):
-            raise ValueError(
-                "Mantis is language-conditioned but batch['task'] is missing or empty. Datasets need a task string "
-                "per frame; envs must expose a non-empty `task_description`."
-            )
-        cameras = {primary, wrist}
+
+    def _check_values(self, batch: dict) -> None:
+        """Float images in [0, 1], finite tensors, and a state that went through the normalizer."""
+        cameras = set(self.config.camera_keys)
         for key in cameras & batch.keys():
             if isinstance(batch[key], Tensor) and not batch[key].is_floating_point():
                 raise ValueError(
@@ -249,18 +274,6 @@ class MantisPolicy(PreTrainedPolicy):
                     f"batch['{OBS_STATE}'] reaches {max(-low, high):.3g} but the policy expects a mean/std-normalised "
                     f"state (|value| <= {MAX_NORMALIZED_STATE:g}): check the dataset/env state, and feed it through "
                     "the policy's preprocessor (its normalizer step)."
-                )
-        if self.config.use_state:
-            state = batch.get(OBS_STATE)
-            check_state_size(None if state is None else state.shape[-1], self.config.state_dim, "batch")
-        if training:
-            if ACTION not in batch or batch[ACTION] is None:
-                raise KeyError(f"Training needs batch['{ACTION}'].")
-            if batch[ACTION].shape[-1] != self.config.action_dim:
-                raise ValueError(
-                    f"batch['{ACTION}'] has dimension {batch[ACTION].shape[-1]} but the policy was built for "
-                    f"{self.config.action_dim} (its '{ACTION}' output feature). Use a dataset with the same action "
-                    "space or start a new policy on this one."
                 )
 
     def camera_inputs(self, batch: dict) -> tuple[Tensor, Tensor | None]:

@@ -212,6 +212,19 @@ def _record_episodes(
     return episodes_run, successes, None
 
 
+def _check_request(task: str, instruction_set: str, episodes: int) -> None:
+    """A known task, an instruction set it records, and a positive episode count."""
+    check_task(task)
+    check_instruction_set(instruction_set, task)
+    if task in MULTI_OBJECT_TASKS and instruction_set != "id":
+        raise ValueError(
+            f"{task} records its 'id' instructions only: {instruction_set!r} is an out-of-distribution "
+            "evaluation set (use it with lerobot-eval --env.instruction_set)."
+        )
+    if episodes <= 0:
+        raise ValueError(f"episodes must be a positive number of episodes to run, got {episodes}.")
+
+
 def record_dataset(
     task: str,
     episodes: int,
@@ -231,15 +244,7 @@ def record_dataset(
     `expert_success_rate` and `seconds`. See the module docstring for what an interrupt leaves behind.
     """
     root = Path(root)
-    check_task(task)
-    check_instruction_set(instruction_set, task)
-    if task in MULTI_OBJECT_TASKS and instruction_set != "id":
-        raise ValueError(
-            f"{task} records its 'id' instructions only: {instruction_set!r} is an out-of-distribution "
-            "evaluation set (use it with lerobot-eval --env.instruction_set)."
-        )
-    if episodes <= 0:
-        raise ValueError(f"episodes must be a positive number of episodes to run, got {episodes}.")
+    _check_request(task, instruction_set, episodes)
     repo_id = repo_id or f"local/{root.name}"
     env_cfg = FetchEnv(
         task=task,

@@ -79,6 +79,55 @@ def _repeat(instruction: tuple[Tensor, Tensor] | None, times: int) -> tuple[Tens
     return states.repeat(times, 1, 1), valid.repeat(times, 1)
 
 
+def _check_options(
+    condition_dropout: float,
+    prediction_type: str,
+    instruction_modulation: bool,
+    num_instruction_tokens: int,
+    state_dim: int | None,
+    state_token_sizes: tuple[int, ...] | None,
+    repeated_diffusion_steps: int,
+) -> None:
+    """Reject head options that contradict each other or lie out of range."""
+    if not 0.0 <= condition_dropout <= 1.0:
+        raise ValueError(f"condition_dropout must be in [0, 1], got {condition_dropout}")
+    if prediction_type not in PREDICTION_TYPES:
+        raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
+    if instruction_modulation and not num_instruction_tokens:
+        raise ValueError("instruction_modulation needs num_instruction_tokens > 0")
+    if state_token_sizes is not None and (state_dim is None or sum(state_token_sizes) != state_dim):
+        raise ValueError(
+            f"state_token_sizes {tuple(state_token_sizes)} must add up to the state's size {state_dim}"
+        )
+    if repeated_diffusion_steps < 1:
+        raise ValueError(f"repeated_diffusion_steps must be >= 1, got {repeated_diffusion_steps}")
+
+
+def _schedulers(
+    num_train_timesteps: int, prediction_type: str, clip_sample: bool
+) -> tuple[DDPMScheduler, DDIMScheduler]:
+    """The DDPM cosine schedule that noises training chunks and the DDIM sampler that denoises them."""
+    noise_scheduler = DDPMScheduler(
+        num_train_timesteps=num_train_timesteps,
+        beta_schedule=_BETA_SCHEDULE,
+        prediction_type=prediction_type,
+        clip_sample=clip_sample,
+    )
+    sample_scheduler = DDIMScheduler(
+        num_train_timesteps=num_train_timesteps,
+        beta_schedule=_BETA_SCHEDULE,
+        prediction_type=prediction_type,
+        # Normalised actions lie in [-1, 1]: clipping the x0 estimate of every step keeps an undertrained
+        # head's samples in range (unclipped, they can run off; the official sampler does not clip).
+        clip_sample=clip_sample,
+        # IDDPM's respaced DDIM uses alpha_bar_prev = 1 after t = 0, so the last step returns the x0 estimate.
+        set_alpha_to_one=True,
+        timestep_spacing="leading",
+        steps_offset=0,
+    )
+    return noise_scheduler, sample_scheduler
+
+
 class DiTActionHead(nn.Module):
     """Diffusion-transformer action head mapping condition tokens (B, N, Dc) to an action chunk (B, H, A).
 
@@ -109,18 +158,15 @@ class DiTActionHead(nn.Module):
         clip_sample: bool = False,
     ):
         super().__init__()
-        if not 0.0 <= condition_dropout <= 1.0:
-            raise ValueError(f"condition_dropout must be in [0, 1], got {condition_dropout}")
-        if prediction_type not in PREDICTION_TYPES:
-            raise ValueError(f"prediction_type must be one of {PREDICTION_TYPES}, got {prediction_type!r}")
-        if instruction_modulation and not num_instruction_tokens:
-            raise ValueError("instruction_modulation needs num_instruction_tokens > 0")
-        if state_token_sizes is not None and (state_dim is None or sum(state_token_sizes) != state_dim):
-            raise ValueError(
-                f"state_token_sizes {tuple(state_token_sizes)} must add up to the state's size {state_dim}"
-            )
-        if repeated_diffusion_steps < 1:
-            raise ValueError(f"repeated_diffusion_steps must be >= 1, got {repeated_diffusion_steps}")
+        _check_options(
+            condition_dropout,
+            prediction_type,
+            instruction_modulation,
+            num_instruction_tokens,
+            state_dim,
+            state_token_sizes,
+            repeated_diffusion_steps,
+        )
         self.condition_dim = condition_dim
         self.action_dim = action_dim
         self.chunk_size = chunk_size
@@ -138,6 +184,46 @@ class DiTActionHead(nn.Module):
         self.timestep_proj = Timesteps(_TIMESTEP_FREQ_DIM, flip_sin_to_cos=True, downscale_freq_shift=0)
         self.timestep_embedder = TimestepEmbedding(_TIMESTEP_FREQ_DIM, hidden_size, act_fn="silu")
         self.condition_embedder = nn.Linear(condition_dim, hidden_size)
+        self._add_optional_paths(
+            condition_dim,
+            hidden_size,
+            num_layers,
+            state_dim,
+            state_token_sizes,
+            num_visual_tokens,
+            instruction_modulation,
+            num_instruction_tokens,
+        )
+        self.null_condition = nn.Parameter(torch.empty(1, condition_dim))
+        self.num_prefix_tokens = (
+            num_condition_tokens + len(self.state_token_sizes) + num_visual_tokens + num_instruction_tokens
+        )
+        self.pos_embed = nn.Parameter(
+            torch.randn(self.num_prefix_tokens + chunk_size, hidden_size) * hidden_size**-0.5
+        )
+        self.blocks = nn.ModuleList(_dit_block(hidden_size, num_heads, mlp_ratio) for _ in range(num_layers))
+        self.final_norm = nn.LayerNorm(hidden_size, eps=_LN_EPS, elementwise_affine=False)
+        self.final_proj = nn.Linear(hidden_size, action_dim)
+        self._init_weights()
+
+        # Parameter-free helpers, kept out of state_dict.
+        self.noise_scheduler, self.sample_scheduler = _schedulers(
+            num_train_timesteps, prediction_type, clip_sample
+        )
+
+    def _add_optional_paths(
+        self,
+        condition_dim: int,
+        hidden_size: int,
+        num_layers: int,
+        state_dim: int | None,
+        state_token_sizes: tuple[int, ...] | None,
+        num_visual_tokens: int,
+        instruction_modulation: bool,
+        num_instruction_tokens: int,
+    ) -> None:
+        """The embedders of the opt-in prefix paths (state, visual and instruction skips, instruction modulation);
+        None where a path is off."""
         # The state as one token, or split into consecutive groups (e.g. gripper, one group per object), each its
         # own token: then the instruction can select an object's group by attention instead of a product of features.
         self.state_token_sizes = tuple(state_token_sizes or ((state_dim,) if state_dim is not None else ()))
@@ -161,37 +247,6 @@ class DiTActionHead(nn.Module):
             nn.ModuleList(nn.Linear(hidden_size, 6 * hidden_size) for _ in range(num_layers))
             if instruction_modulation
             else None
-        )
-        self.null_condition = nn.Parameter(torch.empty(1, condition_dim))
-        self.num_prefix_tokens = (
-            num_condition_tokens + len(self.state_token_sizes) + num_visual_tokens + num_instruction_tokens
-        )
-        self.pos_embed = nn.Parameter(
-            torch.randn(self.num_prefix_tokens + chunk_size, hidden_size) * hidden_size**-0.5
-        )
-        self.blocks = nn.ModuleList(_dit_block(hidden_size, num_heads, mlp_ratio) for _ in range(num_layers))
-        self.final_norm = nn.LayerNorm(hidden_size, eps=_LN_EPS, elementwise_affine=False)
-        self.final_proj = nn.Linear(hidden_size, action_dim)
-        self._init_weights()
-
-        # Parameter-free helpers, kept out of state_dict.
-        self.noise_scheduler = DDPMScheduler(
-            num_train_timesteps=num_train_timesteps,
-            beta_schedule=_BETA_SCHEDULE,
-            prediction_type=prediction_type,
-            clip_sample=clip_sample,
-        )
-        self.sample_scheduler = DDIMScheduler(
-            num_train_timesteps=num_train_timesteps,
-            beta_schedule=_BETA_SCHEDULE,
-            prediction_type=prediction_type,
-            # Normalised actions lie in [-1, 1]: clipping the x0 estimate of every step keeps an undertrained
-            # head's samples in range (unclipped, they can run off; the official sampler does not clip).
-            clip_sample=clip_sample,
-            # IDDPM's respaced DDIM uses alpha_bar_prev = 1 after t = 0, so the last step returns the x0 estimate.
-            set_alpha_to_one=True,
-            timestep_spacing="leading",
-            steps_offset=0,
         )
 
     def _init_weights(self) -> None:
@@ -247,6 +302,27 @@ class DiTActionHead(nn.Module):
         tokens);
         `action_is_pad` (B, H) bool hides padded action tokens from attention.
         """
+        self._check_inputs(noisy_actions, condition, state, visual, instruction)
+        with self._no_autocast():
+            x, key_padding_mask, modulation = self._embed_tokens(
+                noisy_actions, timesteps, condition, state, drop_condition, action_is_pad, visual, instruction
+            )
+            for i, block in enumerate(self.blocks):
+                if modulation is None:
+                    x = block(x, src_key_padding_mask=key_padding_mask)
+                else:
+                    x = _modulated_block(block, x, key_padding_mask, self.block_modulations[i](modulation))
+            return self.final_proj(self.final_norm(x[:, -self.chunk_size :]))
+
+    def _check_inputs(
+        self,
+        noisy_actions: Tensor,
+        condition: Tensor,
+        state: Tensor | None,
+        visual: Tensor | None,
+        instruction: tuple[Tensor, Tensor] | None,
+    ) -> None:
+        """Reject inputs whose shapes, or whose presence, do not match the paths the head was built with."""
         if condition.shape[1:] != (self.num_condition_tokens, self.condition_dim):
             raise ValueError(
                 f"condition must be (B, {self.num_condition_tokens}, {self.condition_dim}), "
@@ -273,55 +349,57 @@ class DiTActionHead(nn.Module):
                 f"instruction states must be (B, {self.num_instruction_tokens}, {self.condition_dim}) exactly when "
                 "the head was built with num_instruction_tokens > 0"
             )
-        dtype = self.pos_embed.dtype
-        with self._no_autocast():
-            condition = condition.to(dtype)
-            if drop_condition is not None:
-                null = self.null_condition.expand_as(condition)
-                condition = torch.where(drop_condition[:, None, None], null, condition)
-            t_emb = self.timestep_embedder(self.timestep_proj(timesteps).to(dtype))[:, None]
-            prefix = [self.condition_embedder(condition) + t_emb]
-            if self.state_embedder is not None:
-                prefix.append(self.state_embedder(state.to(dtype))[:, None] + t_emb)
-            elif self.state_group_embedders is not None:
-                groups = state.to(dtype).split(self.state_token_sizes, dim=-1)
-                tokens = [
-                    embed(group) for embed, group in zip(self.state_group_embedders, groups, strict=True)
-                ]
-                prefix.append(torch.stack(tokens, 1) + t_emb)
-            if self.visual_embedder is not None:
-                visual = visual.to(dtype)
-                if drop_condition is not None:
-                    visual = visual.masked_fill(drop_condition[:, None, None], 0.0)
-                prefix.append(self.visual_embedder(visual) + t_emb)
-            modulation = None
-            hidden = torch.zeros(
-                noisy_actions.shape[0],
-                self.num_prefix_tokens + self.chunk_size,
-                dtype=torch.bool,
-                device=noisy_actions.device,
-            )
-            if self.instruction_embedder is not None:
-                states, valid = instruction[0].to(dtype), instruction[1].bool()
-                if drop_condition is not None:
-                    states = states.masked_fill(drop_condition[:, None, None], 0.0)
-                prefix.append(self.instruction_embedder(states) + t_emb)
-                hidden[
-                    :, self.num_prefix_tokens - self.num_instruction_tokens : self.num_prefix_tokens
-                ] = ~valid
-                if self.modulation_embedder is not None:
-                    modulation = F.silu(self.modulation_embedder(_masked_mean(states, valid)) + t_emb[:, 0])
-            x = torch.cat([*prefix, self.action_embedder(noisy_actions.to(dtype))], dim=1) + self.pos_embed
 
-            if action_is_pad is not None:
-                hidden[:, self.num_prefix_tokens :] = action_is_pad.bool()
-            key_padding_mask = hidden if hidden.any() else None
-            for i, block in enumerate(self.blocks):
-                if modulation is None:
-                    x = block(x, src_key_padding_mask=key_padding_mask)
-                else:
-                    x = _modulated_block(block, x, key_padding_mask, self.block_modulations[i](modulation))
-            return self.final_proj(self.final_norm(x[:, -self.chunk_size :]))
+    def _embed_tokens(
+        self,
+        noisy_actions: Tensor,
+        timesteps: Tensor,
+        condition: Tensor,
+        state: Tensor | None,
+        drop_condition: Tensor | None,
+        action_is_pad: Tensor | None,
+        visual: Tensor | None,
+        instruction: tuple[Tensor, Tensor] | None,
+    ) -> tuple[Tensor, Tensor | None, Tensor | None]:
+        """The prefix and action tokens with positions (B, P + H, hidden), the attention's key padding mask (None
+        when nothing is hidden) and the blocks' modulation input (None without instruction modulation)."""
+        dtype = self.pos_embed.dtype
+        condition = condition.to(dtype)
+        if drop_condition is not None:
+            null = self.null_condition.expand_as(condition)
+            condition = torch.where(drop_condition[:, None, None], null, condition)
+        t_emb = self.timestep_embedder(self.timestep_proj(timesteps).to(dtype))[:, None]
+        prefix = [self.condition_embedder(condition) + t_emb]
+        if self.state_embedder is not None:
+            prefix.append(self.state_embedder(state.to(dtype))[:, None] + t_emb)
+        elif self.state_group_embedders is not None:
+            groups = state.to(dtype).split(self.state_token_sizes, dim=-1)
+            tokens = [embed(group) for embed, group in zip(self.state_group_embedders, groups, strict=True)]
+            prefix.append(torch.stack(tokens, 1) + t_emb)
+        if self.visual_embedder is not None:
+            visual = visual.to(dtype)
+            if drop_condition is not None:
+                visual = visual.masked_fill(drop_condition[:, None, None], 0.0)
+            prefix.append(self.visual_embedder(visual) + t_emb)
+        modulation = None
+        hidden = torch.zeros(
+            noisy_actions.shape[0],
+            self.num_prefix_tokens + self.chunk_size,
+            dtype=torch.bool,
+            device=noisy_actions.device,
+        )
+        if self.instruction_embedder is not None:
+            states, valid = instruction[0].to(dtype), instruction[1].bool()
+            if drop_condition is not None:
+                states = states.masked_fill(drop_condition[:, None, None], 0.0)
+            prefix.append(self.instruction_embedder(states) + t_emb)
+            hidden[:, self.num_prefix_tokens - self.num_instruction_tokens : self.num_prefix_tokens] = ~valid
+            if self.modulation_embedder is not None:
+                modulation = F.silu(self.modulation_embedder(_masked_mean(states, valid)) + t_emb[:, 0])
+        x = torch.cat([*prefix, self.action_embedder(noisy_actions.to(dtype))], dim=1) + self.pos_embed
+        if action_is_pad is not None:
+            hidden[:, self.num_prefix_tokens :] = action_is_pad.bool()
+        return x, (hidden if hidden.any() else None), modulation
 
     def loss(
         self,

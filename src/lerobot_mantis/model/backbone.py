@@ -452,12 +452,7 @@ class MantisBackbone(nn.Module):
         model = self.vlm.model
         input_ids = inputs["input_ids"]
         grid = inputs["image_grid_thw"]
-        embeds = model.get_input_embeddings()(input_ids)
-        image_embeds = model.get_image_features(inputs["pixel_values"], grid).pooler_output
-        flat = torch.cat(image_embeds).to(embeds.dtype)
-        embeds = embeds.masked_scatter(
-            (input_ids == self.image_token_id).unsqueeze(-1).expand_as(embeds), flat
-        )
+        embeds, image_embeds = self._input_embeddings(inputs)
         # Instruction and primary-image masks: only ATE's attention probe and the instruction path read them.
         needs_text = text_to_image_attention or self.config.action_instruction_tokens > 0
         text, primary = self._text_and_primary(input_ids) if needs_text else (None, None)
@@ -490,13 +485,7 @@ class MantisBackbone(nn.Module):
             input_ids, torch.tensor(self.gap_ids + self.latent_ids, device=input_ids.device)
         )
         action_mask = torch.isin(input_ids, torch.tensor(self.action_ids, device=input_ids.device))
-        from_embeddings = self.config.action_instruction_source == "embedding"
-        instruction_states, instruction_valid = self._instruction_states(
-            embeds if from_embeddings else hidden, text
-        )
-        if from_embeddings and instruction_states is not None:
-            # The tokens' own input embeddings, RMS-normalised to the scale of the last layer's (padding stays 0).
-            instruction_states = F.rms_norm(instruction_states, (width,))
+        instruction_states, instruction_valid = self._instruction_states(embeds, hidden, text)
         return BackboneOutput(
             visual_tokens=torch.stack(image_embeds[::images_per_sample]),
             foresight_states=hidden[foresight_mask].view(batch, -1, width),
@@ -508,17 +497,40 @@ class MantisBackbone(nn.Module):
             wrist_tokens=torch.stack(image_embeds[1::2]) if images_per_sample == 2 else None,
         )
 
-    def _instruction_states(self, hidden: Tensor, text: Tensor | None) -> tuple[Tensor | None, Tensor | None]:
-        """The states `hidden` (B, S, D) at the first `action_instruction_tokens` instruction positions of `text` (B, S),
-        right-padded with zeros, and their validity; (None, None) when that count is 0."""
+    def _input_embeddings(self, inputs: BatchFeature) -> tuple[Tensor, tuple[Tensor, ...]]:
+        """The LLM's input embeddings (B, S, D) with the ViT's merged patch tokens in the image positions, and those
+        tokens per image."""
+        model = self.vlm.model
+        input_ids = inputs["input_ids"]
+        embeds = model.get_input_embeddings()(input_ids)
+        image_embeds = model.get_image_features(
+            inputs["pixel_values"], inputs["image_grid_thw"]
+        ).pooler_output
+        flat = torch.cat(image_embeds).to(embeds.dtype)
+        embeds = embeds.masked_scatter(
+            (input_ids == self.image_token_id).unsqueeze(-1).expand_as(embeds), flat
+        )
+        return embeds, image_embeds
+
+    def _instruction_states(
+        self, embeds: Tensor, hidden: Tensor, text: Tensor | None
+    ) -> tuple[Tensor | None, Tensor | None]:
+        """The instruction path's states at the first `action_instruction_tokens` instruction positions of `text`
+        (B, S), right-padded with zeros, and their validity; (None, None) when that count is 0. They are the last
+        layer's `hidden` (B, S, D), or with `action_instruction_source="embedding"` the input `embeds`,
+        RMS-normalised to the scale of the last layer's (padding stays 0)."""
         count = self.config.action_instruction_tokens
         if text is None or count == 0:
             return None, None
+        from_embeddings = self.config.action_instruction_source == "embedding"
+        source = embeds if from_embeddings else hidden
         index, valid = _positions(text)
         index, valid = index[:, :count], valid[:, :count]
-        states = hidden.gather(1, index[..., None].expand(-1, -1, hidden.shape[-1])) * valid[..., None]
+        states = source.gather(1, index[..., None].expand(-1, -1, source.shape[-1])) * valid[..., None]
         missing = count - index.shape[1]
         if missing > 0:
             states = F.pad(states, (0, 0, 0, missing))
             valid = F.pad(valid, (0, missing))
+        if from_embeddings:
+            states = F.rms_norm(states, (states.shape[-1],))
         return states, valid
