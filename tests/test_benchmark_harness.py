@@ -112,6 +112,30 @@ def test_finished_training_and_evaluation_are_reused(tmp_path):
     assert result["wall_s"] == {"record": 0.0, "train": 0.0, "eval": 0.0, "cell": result["wall_s"]["cell"]}
 
 
+def test_a_pruned_checkpoint_keeps_its_evaluation_in_the_convergence(tmp_path):
+    out = no_bin_harness(tmp_path)
+    run = Run("act", "FetchPush-v4", 0)
+    cell = Cell("main", run, convergence=True)
+    store.write_json(out.run_dir(run) / "train.json", {"wall_s": 5.0, "step_s": 0.5, "loss_curve": []})
+    (out.dataset_root("FetchPush-v4") / "meta").mkdir(parents=True)
+    first, last = SMOKE.checkpoint_steps
+    add_checkpoint(out, run, last)  # the intermediate one was pruned after its evaluation
+    for step, success in ((first, 20.0), (last, 40.0)):
+        eval_dir = out.run_dir(run) / "eval" / cell.eval_name / f"step{step:06d}"
+        summary = {"step": step, "wall_s": 1.0, **commands.read_eval(write_eval_info(eval_dir, success, 2))}
+        store.write_json(eval_dir.with_suffix(".json"), summary)
+    result = out.run_cell(cell)
+    assert [(p["step"], p["success"]) for p in result["convergence"]] == [(first, 20.0), (last, 40.0)]
+
+
+def test_an_evaluation_without_its_checkpoint_names_the_run_to_delete(tmp_path):
+    out = no_bin_harness(tmp_path)
+    run = Run("act", "FetchPush-v4", 0)
+    add_checkpoint(out, run, SMOKE.steps)
+    with pytest.raises(FileNotFoundError, match=f"no checkpoint at step 5 .* delete {out.run_dir(run)}"):
+        out.evaluate(Cell("main", run, convergence=True), 5)
+
+
 def test_a_metaworld_evaluation_waits_for_the_one_in_progress(tmp_path, capsys):
     out = dataclasses.replace(no_bin_harness(tmp_path), metaworld_eval_lock=tmp_path / "eval.lock")
     cell = Cell("main", Run("act", "button-press-v3", 0))
@@ -530,7 +554,7 @@ def _entry(suite, policy, variant, success, steps=2000, seed=0, instruction_set=
 def test_targets_are_judged_from_the_summary():
     from bench.targets import judge_targets
 
-    zones = "FetchPickPlaceZones-v0"
+    zones, push_multi = "FetchPickPlaceZones-v0", "FetchPushMulti-v0"
     cells = [
         _entry("main", "act", "state", 0.5, steps=1000),
         _entry("main", "act", "state", 0.8),
@@ -547,12 +571,13 @@ def test_targets_are_judged_from_the_summary():
         ),
         _entry("language", "act", "state", 0.2, task=zones, wrong_object=0.4),
         _entry("language", "diffusion", "state", 0.0, task=zones, wrong_object=0.0),
+        _entry("language", "act", "state", 0.0, task=push_multi, wrong_object=0.2),
     ]
     budget = {
         "fetch_tasks": ["FetchPickAndPlace-v4"],
         "focus_task": "FetchPickAndPlace-v4",
         "ablation_seeds": [0, 1, 2],
-        "language_tasks": [zones],
+        "language_tasks": [zones, push_multi],
     }
     verdicts = {v["target"]: v for v in judge_targets({"budget": budget, "cells": cells})}
     state = verdicts["FetchPickAndPlace-v4: Mantis-tiny (state) ≥ ACT + 5"]
@@ -574,6 +599,9 @@ def test_targets_are_judged_from_the_summary():
     assert act["status"] == "met" and "66.7 % wrong" in act["measured"]  # 40 wrong of 60 attempts
     diffusion = verdicts[f"{zones}: diffusion moves the wrong block at chance (66.7 % of its attempts)"]
     assert diffusion["status"] == "not met" and diffusion["measured"] == "no block moved in any episode"
+    knocks = verdicts[f"{push_multi}: act moves the wrong block at chance (66.7 % of its attempts)"]
+    # 100 % wrong of 20: with no placement the share says nothing about a choice among blocks.
+    assert knocks["status"] == "not met" and knocks["gap"].startswith("it placed no block")
 
 
 def test_the_ablation_verdict_carries_the_variants_held_out_action_error():

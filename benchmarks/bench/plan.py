@@ -113,6 +113,16 @@ class Budget:
         )
         return {key: getattr(self, key) for key in keys}
 
+    @property
+    def save_freq(self) -> int:
+        """lerobot-train's --save_freq: convergence_points evenly spaced checkpoints."""
+        return max(1, self.steps // self.convergence_points)
+
+    @property
+    def checkpoint_steps(self) -> list[int]:
+        """The steps lerobot-train saves a checkpoint at: every save_freq steps, and the last step."""
+        return sorted({*range(self.save_freq, self.steps + 1, self.save_freq), self.steps})
+
     def task_eval_episodes(self, task: str) -> int:
         """The episodes of one evaluation of a checkpoint on `task`."""
         return self.metaworld_eval_episodes if is_metaworld(task) else self.eval_episodes
@@ -319,7 +329,6 @@ def train_args(
     variant_args = list(TRAIN_VARIANT_ARGS[variant])
     if variant == "language":
         variant_args.append(f"--policy.language_data_path={language_data}")
-    save_freq = max(1, budget.steps // budget.convergence_points)
     return [
         *POLICY_ARGS[(policy, size)],
         *COMMON_POLICY_ARGS,
@@ -329,7 +338,7 @@ def train_args(
         f"--output_dir={output_dir}",
         f"--steps={budget.steps}",
         f"--batch_size={budget.batch_size}",
-        f"--save_freq={save_freq}",
+        f"--save_freq={budget.save_freq}",
         f"--log_freq={max(1, budget.steps // 50)}",
         f"--seed={seed}",
         "--num_workers=0",

@@ -128,10 +128,13 @@ class Harness(Layout):
     def checkpoint(self, run: Run, step: int) -> Path:
         """The pretrained_model folder of the run's checkpoint at `step`."""
         checkpoints = self.checkpoints_dir(run)
-        return (
-            next(p for p in checkpoints.iterdir() if p.name.isdigit() and int(p.name) == step)
-            / "pretrained_model"
-        )
+        found = next((p for p in checkpoints.iterdir() if p.name.isdigit() and int(p.name) == step), None)
+        if found is None:
+            raise FileNotFoundError(
+                f"{run.task} {run.name} seed {run.seed} has no checkpoint at step {step} in {checkpoints} (pruned "
+                f"after its evaluation?): delete {self.run_dir(run)} to train and evaluate the run again."
+            )
+        return found / "pretrained_model"
 
     def evaluate(self, cell: Cell, step: int, episodes: int | None = None) -> dict:
         """Evaluate the run's checkpoint at `step` with lerobot-eval on `episodes` (default: the budget's) unless
@@ -231,7 +234,8 @@ class Harness(Layout):
         start = time.perf_counter()
         record = self.ensure_dataset(cell.run.task)
         train = self.train(cell.run)
-        steps = self.checkpoint_steps(cell.run) if cell.convergence else [self.budget.steps]
+        # The budget's steps, not the checkpoints on disk: pruned ones keep their evaluations.
+        steps = self.budget.checkpoint_steps if cell.convergence else [self.budget.steps]
         evaluations = [self.evaluate(cell, step) for step in steps]
         if cell.convergence and not self.keep_checkpoints:
             self.prune_checkpoints(cell.run)

@@ -173,8 +173,13 @@ def _wrong_object_target(task: str, policy: str, cell: dict | None) -> dict:
     if attempts == 0:
         return _verdict(target, "no block moved in any episode", False, "no attempt to judge")
     share = cell["wrong_object"] / attempts
-    met = abs(share - WRONG_OBJECT_CHANCE) <= WRONG_OBJECT_TOLERANCE
     measured = f"wrong {_pct(cell['wrong_object'])}, success {_pct(cell['success'])}: {_pct(share)} wrong"
+    if cell["success"] == 0:
+        # Without one placement, every flag is a block knocked while failing: no choice among blocks to judge.
+        return _verdict(
+            target, measured, False, "it placed no block, so its flags show no choice among blocks"
+        )
+    met = abs(share - WRONG_OBJECT_CHANCE) <= WRONG_OBJECT_TOLERANCE
     return _verdict(target, measured, met, f"{100 * (share - WRONG_OBJECT_CHANCE):+.1f} points from chance")
 
 
