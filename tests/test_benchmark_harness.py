@@ -262,6 +262,46 @@ def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
         publish.replace_block(tmp_path / "published" / "results.md", "smoke", "x")
 
 
+def test_a_published_record_resumes_on_a_fresh_machine(tmp_path):
+    first = no_bin_harness(tmp_path)
+    first.check_budget()
+    cell = Cell("main", Run("act", "FetchPush-v4", 0), convergence=True)
+    stored = store_cell(tmp_path, first, cell, [20.0, 40.0])
+    floor = {"task": "FetchPush-v4", "seeds": [1000], "solved": [False], "success": 0.0}
+    store.write_json(first.output / "baselines" / "do_nothing-FetchPush-v4.json", floor)
+    cli.write_report(first.output)
+    published = tmp_path / "published"
+    publish.publish_report(first.output, published)
+    assert {str(p) for p in store.record_paths(published / "record")} == {
+        "budget.json",
+        f"cells/main/{cell.id}.json",
+        "baselines/do_nothing-FetchPush-v4.json",
+    }
+
+    # Another machine: an output folder of its own, a run over another task, nothing to train with.
+    fresh = Harness(
+        tmp_path / "fresh", dataclasses.replace(SMOKE, fetch_tasks=("FetchReach-v4",)), bin_dir=tmp_path
+    )
+    fresh.check_budget()
+    restored = store.restore_record(published / "record", fresh.output)
+    assert f"cells/main/{cell.id}.json" in {str(p) for p in restored} and Path("budget.json") not in restored
+    assert fresh.run_cell(cell) == stored  # read back, not recomputed
+    budget = json.loads((fresh.output / "budget.json").read_text())["budget"]
+    assert budget["fetch_tasks"] == list(dict.fromkeys([*SMOKE.fetch_tasks, "FetchReach-v4"]))
+    assert store.restore_record(published / "record", fresh.output) == []  # what it has stays its own
+
+    # Publishing from a folder that lacks the record's results would drop them from the summary.
+    lacking = no_bin_harness(tmp_path / "lacking")
+    lacking.check_budget()
+    cli.write_report(lacking.output)
+    with pytest.raises(SystemExit, match="--resume-from"):
+        publish.publish_report(lacking.output, published)
+    other = Harness(tmp_path / "other", dataclasses.replace(SMOKE, steps=20), bin_dir=tmp_path)
+    other.check_budget()
+    with pytest.raises(SystemExit, match="another budget"):
+        store.restore_record(published / "record", other.output)
+
+
 def test_language_suite_covers_the_multi_object_tasks_and_reports_wrong_objects(tmp_path):
     budget = BUDGETS["standard"]
     cells, skipped = plan.plan_cells(budget, ("language",), plan.POLICIES, language_data=None)

@@ -27,6 +27,11 @@ recomputed, a finished training or evaluation is reused by every cell that needs
 after a checkpoint resumes from it, so an interrupted run continues where it stopped. Outputs under --output (default
 outputs/benchmarks/<budget>): results.md, results.json, plots/*.png, cells/<suite>/*.json (one per cell),
 datasets/, runs/<task>/<policy>-<variant>/seed<k>/ (train log, loss curve, checkpoints, evaluations).
+
+    python benchmarks/harness.py --budget standard --resume-from benchmarks/results --publish benchmarks/results
+
+continues the committed results on any machine: --publish keeps the result JSONs in benchmarks/results/record/
+(not the checkpoints or datasets), --resume-from copies them back, so only the unfinished cells are computed.
 """
 
 import argparse
@@ -45,7 +50,7 @@ from .plots import plot_report
 from .publish import publish_report
 from .results import build_report
 from .runner import METAWORLD_EVAL_LOCK, Harness
-from .store import write_json
+from .store import restore_record, write_json
 from .summary import build_summary
 from .tables import render_markdown
 from .tasks import BENCHMARK_TASKS, is_metaworld
@@ -71,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.speed_probe:
         run_speed_probe(harness, args.speed_probe)
         return 0
+    if args.resume_from:
+        restored = restore_record(args.resume_from / "record", output)
+        print(f"restored {len(restored)} results from {args.resume_from / 'record'} into {output}")
     cells, skipped = plan_cells(budget, args.suites, args.policies, args.language_data)
     for note in skipped:
         print(f"skipped suite {note}")
@@ -124,7 +132,13 @@ def run_suites(
     trained = [c.run for c in cells if c.suite in ("main", "ablation") and not is_metaworld(c.run.task)]
     for run in dict.fromkeys(trained):
         if harness.cell_path(next(c for c in cells if c.run == run)).exists():
-            harness.action_error(run)
+            try:
+                harness.action_error(run)
+            except (
+                FileNotFoundError
+            ) as error:  # a cell restored from a record, its checkpoint not on this machine
+                failures.append(f"held-out action error of {run.task} {run.name} seed {run.seed}: {error}")
+                tqdm.write(f"FAILED {failures[-1]}")
     if "speed" in suites:
         try:
             harness.run_speed(policies)
@@ -206,8 +220,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument(
         "--publish",
         type=Path,
-        help="after the report, copy summary.json, results.md and the plots here (e.g. benchmarks/results) and "
-        "render the budget's tables in README.md and benchmarks/README.md from summary.json",
+        help="after the report, copy summary.json, results.md, the plots and the result JSONs (record/) here (e.g. "
+        "benchmarks/results) and render the budget's tables in README.md and benchmarks/README.md from summary.json",
+    )
+    parser.add_argument(
+        "--resume-from",
+        type=Path,
+        help="first copy into the output folder the results published in this folder's record/ that it lacks "
+        "(e.g. benchmarks/results): on a fresh machine only the unfinished cells are computed",
     )
     parser.add_argument("--speed-probe", help=argparse.SUPPRESS)  # internal: one speed measurement, JSON spec
     args = parser.parse_args(argv)

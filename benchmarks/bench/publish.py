@@ -1,12 +1,13 @@
-"""What the repository keeps of a report: `summary.json`, `results.md` and the plots copied into a folder, and the
-result tables of both READMEs rendered from `summary.json` between their `<!-- results:<budget>:start/end -->`
-markers, so that no number in them is typed by hand."""
+"""What the repository keeps of a report: `summary.json`, `results.md`, the plots and the result JSONs copied into a
+folder, and the result tables of both READMEs rendered from `summary.json` between their
+`<!-- results:<budget>:start/end -->` markers, so that no number in them is typed by hand."""
 
 import json
 import shutil
 import statistics
 from pathlib import Path
 
+from .store import save_record
 from .targets import targets_table
 
 MAIN_COLUMNS = (("mantis_tiny", "pixels"), ("mantis_tiny", "state"), ("act", "state"), ("diffusion", "state"))
@@ -118,7 +119,9 @@ def replace_block(path: Path, name: str, text: str) -> None:
 
 
 def publish_report(output: Path, target: Path, readmes: tuple[Path, ...] = ()) -> list[Path]:
-    """Copy summary.json, results.md and the plots into `target`, and render the budget's block in `readmes`."""
+    """Copy summary.json, results.md, the plots and the result JSONs (`target/record`, see save_record) into
+    `target`, and render the budget's block in `readmes`."""
+    record = save_record(output, target / "record")
     target.mkdir(parents=True, exist_ok=True)
     sources = [output / "summary.json", output / "results.md", *sorted((output / "plots").glob("*.png"))]
     copied = []
@@ -128,4 +131,4 @@ def publish_report(output: Path, target: Path, readmes: tuple[Path, ...] = ()) -
     summary = json.loads((output / "summary.json").read_text())
     for readme in readmes:
         replace_block(readme, summary["budget"]["name"], summary_markdown(summary))
-    return copied
+    return copied + record

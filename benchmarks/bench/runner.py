@@ -17,7 +17,7 @@ from lerobot_mantis.envs import MULTI_OBJECT_TASKS
 from .commands import eval_command, loss_plot, read_eval, summarize_train_log, timed_run
 from .measures import cell_result, constant_action_errors, do_nothing_success, held_out_action_error
 from .plan import EVAL_SEED, POLICY_ARGS, Cell, Run, eval_args, train_args
-from .store import Layout, action_error_path, exclusive, machine_info, read_json, write_json
+from .store import Layout, action_error_path, exclusive, machine_info, merge_budget, read_json, write_json
 from .tasks import generate_task_scene_qa, is_metaworld, record_demonstrations, record_held_out
 
 # One lerobot-eval on Meta-World (5 envs × 500 steps of 480² frames) peaks at ≈ 6 GB of RSS for each of the
@@ -47,8 +47,7 @@ class Harness(Layout):
             )
         budget = dataclasses.asdict(self.budget)
         if stored is not None:  # a run over fewer tasks or seeds (--fetch-tasks ...) keeps the others' record
-            for key in ("seeds", "ablation_seeds", "fetch_tasks", "metaworld_tasks", "language_tasks"):
-                budget[key] = list(dict.fromkeys([*stored["budget"].get(key, []), *budget[key]]))
+            budget = merge_budget(stored["budget"], budget)
         write_json(path, {"budget": budget, "fingerprint": self.budget.fingerprint()})
 
     def ensure_dataset(self, task: str) -> dict:

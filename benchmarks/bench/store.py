@@ -4,6 +4,7 @@ import contextlib
 import json
 import os
 import platform
+import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -40,6 +41,68 @@ def write_json(path: Path, data: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(data, indent=2))
     tmp.replace(path)
+
+
+# What the repository keeps of an output folder (`--publish DIR` writes DIR/record, `--resume-from DIR` reads it):
+# the result JSONs the report is built from. Checkpoints and datasets are too big to keep, so a fresh machine
+# trains again only the cells that had not finished.
+RECORD_PATTERNS = (
+    "budget.json",
+    "cells/*/*.json",
+    "baselines/*.json",
+    "action_error/*.json",
+    "final/*.json",
+    "final/cells/*.json",
+)
+BUDGET_LISTS = ("seeds", "ablation_seeds", "fetch_tasks", "metaworld_tasks", "language_tasks")
+
+
+def record_paths(root: Path) -> list[Path]:
+    """The result JSONs under `root` that a record keeps, relative to `root`."""
+    return sorted({p.relative_to(root) for pattern in RECORD_PATTERNS for p in root.glob(pattern)})
+
+
+def merge_budget(stored: dict, budget: dict) -> dict:
+    """`budget` with the tasks and seeds of `stored` kept in front: a run over fewer of them keeps the others'."""
+    return budget | {key: list(dict.fromkeys([*stored.get(key, []), *budget[key]])) for key in BUDGET_LISTS}
+
+
+def save_record(output: Path, record: Path) -> list[Path]:
+    """Copy the output folder's result JSONs into `record` under the same relative paths; return the copies.
+
+    Refuses when `record` holds results the output folder lacks, since the summary published next to it would
+    silently drop them."""
+    missing = sorted(set(record_paths(record)) - set(record_paths(output))) if record.exists() else []
+    if missing:
+        raise SystemExit(
+            f"{record} holds {len(missing)} results that {output} lacks (e.g. {missing[0]}): run the harness with "
+            f"--resume-from {record.parent} to merge them in, or delete them from {record} to drop them."
+        )
+    copies = []
+    for relative in record_paths(output):
+        (record / relative).parent.mkdir(parents=True, exist_ok=True)
+        copies.append(Path(shutil.copy2(output / relative, record / relative)))
+    return copies
+
+
+def restore_record(record: Path, output: Path) -> list[Path]:
+    """Copy into `output` every result of `record` it lacks (its own are newer) and merge the two budgets' task
+    and seed lists; return the relative paths copied. Refuses a record of another budget."""
+    if not (record / "budget.json").exists():
+        raise SystemExit(f"{record} holds no budget.json: it is not a harness record (see --publish).")
+    kept, own = read_json(record / "budget.json"), read_json(output / "budget.json")
+    if own is not None and own["fingerprint"] != kept["fingerprint"]:
+        raise SystemExit(
+            f"{record} holds results of another budget ({kept['fingerprint']}) than {output} "
+            f"({own['fingerprint']}): pass another --output."
+        )
+    copied = [r for r in record_paths(record) if not (output / r).exists()]
+    for relative in copied:
+        (output / relative).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(record / relative, output / relative)
+    if own is not None:
+        write_json(output / "budget.json", own | {"budget": merge_budget(kept["budget"], own["budget"])})
+    return copied
 
 
 def action_error_path(output: Path, run: Run) -> Path:
