@@ -286,6 +286,9 @@ def test_a_published_record_resumes_on_a_fresh_machine(tmp_path):
     restored = store.restore_record(published / "record", fresh.output)
     assert f"cells/main/{cell.id}.json" in {str(p) for p in restored} and Path("budget.json") not in restored
     assert fresh.run_cell(cell) == stored  # read back, not recomputed
+    with pytest.raises(FileNotFoundError, match="restored from a record"):  # its checkpoint stayed behind
+        fresh.action_error(cell.run)
+    assert not (fresh.output / "datasets").exists()  # refused before recording anything
     budget = json.loads((fresh.output / "budget.json").read_text())["budget"]
     assert budget["fetch_tasks"] == list(dict.fromkeys([*SMOKE.fetch_tasks, "FetchReach-v4"]))
     assert store.restore_record(published / "record", fresh.output) == []  # what it has stays its own

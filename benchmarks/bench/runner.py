@@ -127,11 +127,13 @@ class Harness(Layout):
     def checkpoint(self, run: Run, step: int) -> Path:
         """The pretrained_model folder of the run's checkpoint at `step`."""
         checkpoints = self.checkpoints_dir(run)
-        found = next((p for p in checkpoints.iterdir() if p.name.isdigit() and int(p.name) == step), None)
+        folders = checkpoints.iterdir() if checkpoints.is_dir() else ()
+        found = next((p for p in folders if p.name.isdigit() and int(p.name) == step), None)
         if found is None:
             raise FileNotFoundError(
                 f"{run.task} {run.name} seed {run.seed} has no checkpoint at step {step} in {checkpoints} (pruned "
-                f"after its evaluation?): delete {self.run_dir(run)} to train and evaluate the run again."
+                f"after its evaluation, or its cells restored from a record of another machine): to train and "
+                f"evaluate the run again, delete {self.run_dir(run)} and the run's cell JSONs under {self.output}/cells."
             )
         return found / "pretrained_model"
 
@@ -210,17 +212,20 @@ class Harness(Layout):
             record_held_out(task, root)
         reference = self.output / "baselines" / f"constant_actions-{task}.json"
         if not reference.exists():
+            self.ensure_dataset(task)  # the training-mean reference reads the training recording
             write_json(reference, {"task": task} | constant_action_errors(root, self.dataset_root(task)))
         return root
 
     def action_error(self, run: Run) -> dict:
         """Held-out action error of the run's final checkpoint on a Fetch task, computed once."""
-        root = self.held_out_dataset(run.task)
         path = action_error_path(self.output, run)
         if (result := read_json(path)) is not None:
             return result
+        checkpoint = self.checkpoint(
+            run, self.budget.steps
+        )  # before recording: a restored cell may have none
+        root = self.held_out_dataset(run.task)
         tqdm.write(f"held-out action error of {run.task} {run.name} seed {run.seed}")
-        checkpoint = self.checkpoint(run, self.budget.steps)
         result = dataclasses.asdict(run) | held_out_action_error(checkpoint, root)
         write_json(path, result)
         return result
