@@ -543,6 +543,17 @@ def test_language_supervised_runs_learn_from_the_tasks_own_scene_qa(tmp_path, mo
 
 
 @pytest.mark.slow
+def test_an_interrupted_recording_is_recorded_again(tmp_path):
+    out = Harness(tmp_path / "bench", dataclasses.replace(SMOKE, episodes=1))
+    partial = out.dataset_root("FetchReach-v4")
+    partial.mkdir(parents=True)  # what a recording cut off before its summary leaves behind
+    (partial / "stale").write_text("")
+    assert "reused" not in out.ensure_dataset("FetchReach-v4")
+    assert not (partial / "stale").exists() and (partial / "meta" / "info.json").exists()
+    assert out.ensure_dataset("FetchReach-v4")["reused"]
+
+
+@pytest.mark.slow
 def test_an_interrupted_training_resumes_from_its_last_checkpoint(tmp_path):
     """lerobot-train killed after its first checkpoint: the harness resumes it (sample-exact) instead of starting
     over, and its summary says from which step."""

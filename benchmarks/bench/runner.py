@@ -54,8 +54,10 @@ class Harness(Layout):
         """Record the task's scripted demonstrations once; return the recording summary."""
         root = self.dataset_root(task)
         summary_path = root.with_name(f"{task}.record.json")
-        if root.exists():
-            return (read_json(summary_path) or {"root": str(root), "task": task}) | {"reused": True}
+        if (summary := read_json(summary_path)) is not None:
+            return summary | {"reused": True}
+        if root.exists():  # a recording cut off before its summary (written last): it starts again
+            shutil.rmtree(root)
         tqdm.write(f"recording {task}")
         episodes = self.budget.metaworld_episodes if is_metaworld(task) else self.budget.episodes
         summary = record_demonstrations(task, episodes, root)
