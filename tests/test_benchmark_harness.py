@@ -69,6 +69,12 @@ def store_cell(tmp_path: Path, out: Harness, cell: Cell, successes: list[float],
     return json.loads(out.cell_path(cell).read_text())
 
 
+def add_recording(out: Harness, task: str) -> None:
+    """A finished recording of `task` as the harness leaves it: the dataset folder and its summary, written last."""
+    (out.dataset_root(task) / "meta").mkdir(parents=True)
+    store.write_json(out.dataset_root(task).with_name(f"{task}.record.json"), {"task": task, "seconds": 4.0})
+
+
 def add_checkpoint(out: Harness, run: Run, step: int) -> None:
     """An (empty) checkpoint folder in lerobot-train's layout, enough for the harness to plan its evaluation."""
     (out.run_dir(run) / "train" / "checkpoints" / f"{step:06d}" / "pretrained_model").mkdir(parents=True)
@@ -87,9 +93,7 @@ def test_finished_cell_is_not_recomputed(tmp_path):
 def test_unfinished_cell_is_computed(tmp_path):
     out = no_bin_harness(tmp_path)
     cell = Cell("main", Run("act", "FetchPush-v4", 0), convergence=True)
-    (out.dataset_root("FetchPush-v4") / "meta").mkdir(
-        parents=True
-    )  # a recorded dataset, so it goes on to train
+    add_recording(out, "FetchPush-v4")  # so it goes on to train
     with pytest.raises(FileNotFoundError, match="lerobot-train"):
         out.run_cell(cell)
     assert (out.run_dir(cell.run) / "train.log").exists()
@@ -104,7 +108,7 @@ def test_finished_training_and_evaluation_are_reused(tmp_path):
     eval_dir = out.run_dir(run) / "eval" / cell.eval_name / f"step{SMOKE.steps:06d}"
     summary = {"step": SMOKE.steps, "wall_s": 1.0, **commands.read_eval(write_eval_info(eval_dir, 50.0, 2))}
     store.write_json(eval_dir.with_suffix(".json"), summary)
-    (out.dataset_root("FetchPush-v4") / "meta").mkdir(parents=True)
+    add_recording(out, "FetchPush-v4")
     result = out.run_cell(cell)
     assert result["success"] == 50.0 and result["n_episodes"] == 2
     assert result["train"]["step_s"] == 0.5 and result["train"]["reused"]
@@ -117,7 +121,7 @@ def test_a_pruned_checkpoint_keeps_its_evaluation_in_the_convergence(tmp_path):
     run = Run("act", "FetchPush-v4", 0)
     cell = Cell("main", run, convergence=True)
     store.write_json(out.run_dir(run) / "train.json", {"wall_s": 5.0, "step_s": 0.5, "loss_curve": []})
-    (out.dataset_root("FetchPush-v4") / "meta").mkdir(parents=True)
+    add_recording(out, "FetchPush-v4")
     first, last = SMOKE.checkpoint_steps
     add_checkpoint(out, run, last)  # the intermediate one was pruned after its evaluation
     for step, success in ((first, 20.0), (last, 40.0)):
