@@ -134,9 +134,8 @@ def run_suites(
         if harness.cell_path(next(c for c in cells if c.run == run)).exists():
             try:
                 harness.action_error(run)
-            except (
-                FileNotFoundError
-            ) as error:  # a cell restored from a record, its checkpoint not on this machine
+            # A cell restored from a record has no checkpoint on this machine.
+            except FileNotFoundError as error:
                 failures.append(f"held-out action error of {run.task} {run.name} seed {run.seed}: {error}")
                 tqdm.write(f"FAILED {failures[-1]}")
     if "speed" in suites:

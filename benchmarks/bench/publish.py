@@ -131,4 +131,4 @@ def publish_report(output: Path, target: Path, readmes: tuple[Path, ...] = ()) -
     summary = json.loads((output / "summary.json").read_text())
     for readme in readmes:
         replace_block(readme, summary["budget"]["name"], summary_markdown(summary))
-    return copied + record
+    return copied + [target / "record" / r for r in record]

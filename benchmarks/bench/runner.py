@@ -223,9 +223,8 @@ class Harness(Layout):
         path = action_error_path(self.output, run)
         if (result := read_json(path)) is not None:
             return result
-        checkpoint = self.checkpoint(
-            run, self.budget.steps
-        )  # before recording: a restored cell may have none
+        # Before recording anything: a cell restored from a record may have no checkpoint here.
+        checkpoint = self.checkpoint(run, self.budget.steps)
         root = self.held_out_dataset(run.task)
         tqdm.write(f"held-out action error of {run.task} {run.name} seed {run.seed}")
         result = dataclasses.asdict(run) | held_out_action_error(checkpoint, root)

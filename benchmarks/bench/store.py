@@ -67,8 +67,16 @@ def merge_budget(stored: dict, budget: dict) -> dict:
     return budget | {key: list(dict.fromkeys([*stored.get(key, []), *budget[key]])) for key in BUDGET_LISTS}
 
 
+def _copy(relative_paths: list[Path], source: Path, target: Path) -> list[Path]:
+    """Copy each of `relative_paths` from `source` to the same place under `target`; return them."""
+    for relative in relative_paths:
+        (target / relative).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(source / relative, target / relative)
+    return relative_paths
+
+
 def save_record(output: Path, record: Path) -> list[Path]:
-    """Copy the output folder's result JSONs into `record` under the same relative paths; return the copies.
+    """Copy the output folder's result JSONs into `record` under the same relative paths; return those paths.
 
     Refuses when `record` holds results the output folder lacks, since the summary published next to it would
     silently drop them."""
@@ -78,11 +86,7 @@ def save_record(output: Path, record: Path) -> list[Path]:
             f"{record} holds {len(missing)} results that {output} lacks (e.g. {missing[0]}): run the harness with "
             f"--resume-from {record.parent} to merge them in, or delete them from {record} to drop them."
         )
-    copies = []
-    for relative in record_paths(output):
-        (record / relative).parent.mkdir(parents=True, exist_ok=True)
-        copies.append(Path(shutil.copy2(output / relative, record / relative)))
-    return copies
+    return _copy(record_paths(output), output, record)
 
 
 def restore_record(record: Path, output: Path) -> list[Path]:
@@ -96,10 +100,7 @@ def restore_record(record: Path, output: Path) -> list[Path]:
             f"{record} holds results of another budget ({kept['fingerprint']}) than {output} "
             f"({own['fingerprint']}): pass another --output."
         )
-    copied = [r for r in record_paths(record) if not (output / r).exists()]
-    for relative in copied:
-        (output / relative).parent.mkdir(parents=True, exist_ok=True)
-        shutil.copy2(record / relative, output / relative)
+    copied = _copy([r for r in record_paths(record) if not (output / r).exists()], record, output)
     if own is not None:
         write_json(output / "budget.json", own | {"budget": merge_budget(kept["budget"], own["budget"])})
     return copied
