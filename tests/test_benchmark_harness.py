@@ -464,6 +464,23 @@ def test_plan_covers_the_suites(tmp_path):
     }
 
 
+def test_a_suite_can_be_split_by_ablation_variant_and_language_task(tmp_path):
+    args = cli.parse_args(
+        ["--budget", "standard", "--ablation-variants", "flawed_dvf", "--language-tasks", "FetchPushMulti-v0"]
+    )
+    budget = cli.resolve_budget(args)
+    cells, _ = plan.plan_cells(budget, ("ablation", "language"), plan.POLICIES, language_data=None)
+    assert {c.run.variant for c in cells if c.suite == "ablation"} == {"flawed_dvf"}
+    assert {c.run.task for c in cells if c.suite == "language"} == {"FetchPushMulti-v0"}
+    # The budget recorded by a split run keeps the variants and tasks of the runs before it.
+    merged = store.merge_budget(dataclasses.asdict(BUDGETS["standard"]), dataclasses.asdict(budget))
+    assert merged["ablation_variants"] == list(plan.ABLATIONS)
+    assert merged["language_tasks"] == ["FetchPickPlaceZones-v0", "FetchPushMulti-v0"]
+    for wrong in (["--ablation-variants", "no_skip"], ["--language-tasks", "FetchPush-v4"]):
+        with pytest.raises(SystemExit):
+            cli.parse_args(wrong)
+
+
 def test_output_folder_refuses_another_budget(tmp_path):
     no_bin_harness(tmp_path).check_budget()
     no_bin_harness(tmp_path).check_budget()  # the same budget again is fine

@@ -5,6 +5,7 @@
     python benchmarks/harness.py --budget smoke                   # minutes: proves the pipeline end to end
     python benchmarks/harness.py --budget quick --list            # the cells, and which are done
     python benchmarks/harness.py --budget quick --report-only     # tables and plots from the cell JSONs only
+    python benchmarks/harness.py --budget standard --suites ablation --ablation-variants flawed_dvf  # part of a suite
 
 Suites; a cell is (policy, task, seed, variant), the variant being a training ablation, an inference mode or an
 instruction set:
@@ -44,8 +45,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from lerobot_mantis.envs import MULTI_OBJECT_TASKS
+
 from .measures import speed_probe
-from .plan import BUDGETS, POLICIES, REPO, SUITES, Budget, Cell, plan_cells
+from .plan import ABLATIONS, BUDGETS, POLICIES, REPO, SUITES, Budget, Cell, plan_cells
 from .plots import plot_report
 from .publish import publish_report
 from .results import build_report
@@ -182,6 +185,8 @@ def resolve_budget(args: argparse.Namespace) -> Budget:
         "metaworld_eval_episodes": args.metaworld_eval_episodes,
         "seeds": args.seeds,
         "ablation_seeds": args.ablation_seeds,
+        "ablation_variants": args.ablation_variants,
+        "language_tasks": args.language_tasks,
         "fetch_tasks": args.fetch_tasks,
         "metaworld_tasks": args.metaworld_tasks,
         "focus_task": args.focus_task,
@@ -230,9 +235,15 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     )
     parser.add_argument("--speed-probe", help=argparse.SUPPRESS)  # internal: one speed measurement, JSON spec
     args = parser.parse_args(argv)
-    unknown = set(args.suites) - set(SUITES) | set(args.policies) - set(POLICIES)
-    if unknown:
-        parser.error(f"unknown suites or policies: {', '.join(sorted(unknown))}")
+    choices = {
+        "suites": (args.suites, SUITES),
+        "policies": (args.policies, POLICIES),
+        "ablation variants": (args.ablation_variants or (), ABLATIONS),
+        "language tasks": (args.language_tasks or (), MULTI_OBJECT_TASKS),
+    }
+    for kind, (given, known) in choices.items():
+        if unknown := sorted(set(given) - set(known)):
+            parser.error(f"unknown {kind}: {', '.join(unknown)} (choose from {', '.join(known)})")
     return args
 
 
@@ -252,6 +263,12 @@ def _add_budget_overrides(parser: argparse.ArgumentParser) -> None:
         help="Fetch main cells: the final checkpoint again on this many scenes (0: none)",
     )
     parser.add_argument("--ablation-seeds", type=_tuple(int))
+    parser.add_argument(
+        "--ablation-variants", type=_tuple(str), help=f"comma-separated from {','.join(ABLATIONS)}"
+    )
+    parser.add_argument(
+        "--language-tasks", type=_tuple(str), help=f"comma-separated from {','.join(MULTI_OBJECT_TASKS)}"
+    )
     parser.add_argument("--fetch-tasks", type=_tuple(str), help="comma-separated; '' for none")
     parser.add_argument(
         "--metaworld-tasks", type=_tuple(str), help=f"comma-separated from {','.join(BENCHMARK_TASKS)}"

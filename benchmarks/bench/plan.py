@@ -94,6 +94,9 @@ class Budget:
     # floor on the same scenes), when more than eval_episodes: a tighter success estimate than the checkpoints'.
     final_eval_episodes: int = 0
     language_tasks: tuple[str, ...] = ()  # the multi-object tasks of the language suite
+    ablation_variants: tuple[str, ...] = (
+        ABLATIONS  # the ablation suite's variants (a subset resumes a split suite)
+    )
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -267,7 +270,7 @@ def plan_cells(
     if "ablation" in suites:
         cells += [
             Cell("ablation", Run("mantis", budget.focus_task, seed, variant))
-            for variant in ABLATIONS
+            for variant in budget.ablation_variants
             for seed in budget.ablation_seeds
         ]
     if "inference" in suites:

@@ -54,7 +54,14 @@ RECORD_PATTERNS = (
     "final/*.json",
     "final/cells/*.json",
 )
-BUDGET_LISTS = ("seeds", "ablation_seeds", "fetch_tasks", "metaworld_tasks", "language_tasks")
+BUDGET_LISTS = (
+    "seeds",
+    "ablation_seeds",
+    "ablation_variants",
+    "fetch_tasks",
+    "metaworld_tasks",
+    "language_tasks",
+)
 
 
 def record_paths(root: Path) -> list[Path]:
