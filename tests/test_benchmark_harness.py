@@ -712,3 +712,13 @@ def test_the_ablation_verdict_carries_the_variants_held_out_action_error():
     at_floor = [c | {"success": 0.067, "floor": 0.067} for c in cells]
     tie = ablation_target(at_floor, "FetchPickAndPlace-v4", [0, 1, 2], errors)
     assert (tie["status"], tie["gap"]) == ("not met", "every variant at the do-nothing floor (6.7 %)")
+    # One seed one scene (of 30) above the floor: the means keep the order, but nothing was learned.
+    one_scene = [c | {"n_episodes": 30} for c in at_floor]
+    one_scene[0]["success"] = 0.1
+    lead = ablation_target(one_scene, "FetchPickAndPlace-v4", [0, 1, 2], errors)
+    assert (lead["status"], lead["gap"]) == (
+        "not met",
+        "every variant within one scene of the do-nothing floor (6.7 %)",
+    )
+    clear = [c | {"success": 0.2} if c["variant"] == "vanilla" else c for c in one_scene]
+    assert ablation_target(clear, "FetchPickAndPlace-v4", [0, 1, 2], errors)["status"] == "met"

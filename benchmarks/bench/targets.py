@@ -56,19 +56,27 @@ def ablation_target(cells: list[dict], task: str, seeds: list[int], action_error
     """The paper's Table 2 order, vanilla ≥ flawed-DVF ≥ no-DVF, on the means over the ablation seeds; the
     held-out action error of the variants goes next to it, the finer signal where success sits at the floor."""
     target = f"{task}: ablation order vanilla ≥ flawed-DVF ≥ no-DVF ({len(seeds)} seeds)"
-    means, floors = {}, []
+    means, floors, episodes = {}, [], []
     for variant in ABLATIONS:
         found = _final(cells, suite="ablation", task=task, variant=variant)
         if sorted(c["seed"] for c in found) != sorted(seeds):
             return _missing(target, f"{variant} has {len(found)} of {len(seeds)} seeds")
         means[variant] = mean_std([c["success"] for c in found])
         floors += [c["floor"] for c in found if c.get("floor") is not None]
+        episodes += [c["n_episodes"] for c in found if c.get("n_episodes")]
     measured = ", ".join(f"{v} {_pct(m)} ± {100 * s:.1f}" for v, (m, s) in means.items())
     measured += _ablation_action_errors(action_errors, task, len(seeds))
     order = [m for m, _ in means.values()]
     floor = max(floors, default=None)
-    if floor is not None and max(order) <= floor + 1e-9:  # a tie at the floor shows no order at all
-        return _verdict(target, measured, False, f"every variant at the do-nothing floor ({_pct(floor)})")
+    # No variant learned the task when the best one is not a whole scene clear of the do-nothing floor: its lead
+    # is then a single episode on a single seed, and the order among the variants says nothing.
+    scene = 1 / min(episodes) if episodes else 0.0
+    lead = None if floor is None else max(order) - floor
+    if lead is not None and (lead <= 1e-9 or lead < scene - 1e-9):
+        within = "at" if lead <= 1e-9 else "within one scene of"
+        return _verdict(
+            target, measured, False, f"every variant {within} the do-nothing floor ({_pct(floor)})"
+        )
     met = order[0] >= order[1] >= order[2]
     gap = f"vanilla − flawed {100 * (order[0] - order[1]):+.1f}, flawed − none {100 * (order[1] - order[2]):+.1f}"
     return _verdict(target, measured, met, gap)
