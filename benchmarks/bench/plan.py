@@ -94,9 +94,8 @@ class Budget:
     # floor on the same scenes), when more than eval_episodes: a tighter success estimate than the checkpoints'.
     final_eval_episodes: int = 0
     language_tasks: tuple[str, ...] = ()  # the multi-object tasks of the language suite
-    ablation_variants: tuple[str, ...] = (
-        ABLATIONS  # the ablation suite's variants (a subset resumes a split suite)
-    )
+    # The ablation suite's variants; a subset runs part of the suite (--ablation-variants).
+    ablation_variants: tuple[str, ...] = ABLATIONS
 
     @property
     def tasks(self) -> tuple[str, ...]:

@@ -68,15 +68,16 @@ def ablation_target(cells: list[dict], task: str, seeds: list[int], action_error
     measured += _ablation_action_errors(action_errors, task, len(seeds))
     order = [m for m, _ in means.values()]
     floor = max(floors, default=None)
-    # No variant learned the task when the best one is not a whole scene clear of the do-nothing floor: its lead
-    # is then a single episode on a single seed, and the order among the variants says nothing.
-    scene = 1 / min(episodes) if episodes else 0.0
-    lead = None if floor is None else max(order) - floor
-    if lead is not None and (lead <= 1e-9 or lead < scene - 1e-9):
-        within = "at" if lead <= 1e-9 else "within one scene of"
-        return _verdict(
-            target, measured, False, f"every variant {within} the do-nothing floor ({_pct(floor)})"
-        )
+    if floor is not None:
+        # No variant learned the task when the best one is not a whole scene clear of the do-nothing floor: its
+        # lead is then a single episode on a single seed, and the order among the variants says nothing.
+        lead = max(order) - floor
+        scene = 1 / min(episodes) if episodes else 0.0
+        if lead <= 1e-9 or lead < scene - 1e-9:
+            within = "at" if lead <= 1e-9 else "within one scene of"
+            return _verdict(
+                target, measured, False, f"every variant {within} the do-nothing floor ({_pct(floor)})"
+            )
     met = order[0] >= order[1] >= order[2]
     gap = f"vanilla − flawed {100 * (order[0] - order[1]):+.1f}, flawed − none {100 * (order[1] - order[2]):+.1f}"
     return _verdict(target, measured, met, gap)
