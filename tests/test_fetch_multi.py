@@ -84,6 +84,15 @@ def test_eval_config_parses_a_multi_object_task():
     assert cfg.env.features["agent_pos"].shape == (STATE_DIMS[ZONES],)
 
 
+def test_a_reset_with_rare_valid_layouts_still_finds_one():
+    # This seed's first valid FetchPushMulti-v0 layout is draw 11 582; the harness's scene QA met it at scene 11.
+    env = gym.make("FetchPushMulti-v0", disable_env_checker=True)
+    raw, _ = env.reset(seed=1095352899)
+    assert env.unwrapped._in_front_view()
+    assert block_positions(raw["observation"]).shape == (3, 3)
+    env.close()
+
+
 @pytest.mark.slow
 def test_instructed_pair_and_layout_change_across_seeds(state_env):
     env = state_env.unwrapped

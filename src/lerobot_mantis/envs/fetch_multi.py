@@ -48,7 +48,10 @@ WRONG_OBJECT_DISPLACEMENT = 0.03
 VIEW_TOLERANCE = 0.005  # a ray to a visible point first hits a surface at most this much before the point
 # Points checked for visibility across a block's top face or a marker, in units of its half size.
 VIEW_GRID = 0.7 * np.array([[x, y, 0.0] for x in (-1, 0, 1) for y in (-1, 0, 1)])
-LAYOUT_TRIES = 10_000
+# FetchPushMulti-v0 needs 1 037 draws on average (300 seeds; the arm hides many blocks from the front camera), and
+# some seeds more than 10 000 (1095352899: 11 582). A draw costs about 0.1 ms. Layouts that a lower limit found
+# stay the same, since the draws come in the same order.
+LAYOUT_TRIES = 100_000
 
 
 @dataclass(frozen=True)
