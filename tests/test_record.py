@@ -182,6 +182,37 @@ def test_error_mid_recording_leaves_nothing(tmp_path, monkeypatch):
     assert saved and not any(tmp_path.iterdir())
 
 
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_a_signal_the_process_ignores_does_not_stop_a_recording(tmp_path, monkeypatch, signum):
+    """Started with SIGINT ignored (`nohup`, a shell's `&`), the recorder ignores it inside `add_frame` too."""
+    add_frame = LeRobotDataset.add_frame
+    sent = []
+
+    def signal_during_the_first_frame(self, frame):
+        if not sent:
+            sent.append(signum)
+            os.kill(os.getpid(), signum)
+        return add_frame(self, frame)
+
+    monkeypatch.setattr(LeRobotDataset, "add_frame", signal_during_the_first_frame)
+    previous = signal.signal(signum, signal.SIG_IGN)
+    try:
+        summary = record_dataset("FetchReach-v4", episodes=2, root=tmp_path / "dataset", progress=False)
+    except KeyboardInterrupt:
+        pytest.fail(f"{signal.Signals(signum).name}, ignored by the process, stopped the recording")
+    finally:
+        signal.signal(signum, previous)
+    assert sent
+    assert summary["episodes_run"] == 2 and summary["episodes_kept"] == 2
+
+
+def _ctrl_c_as_in_a_terminal():
+    """Give the recorder Ctrl-C's default disposition, as a terminal's foreground job has it: a shell's background job
+    (`make test &`, `nohup`) starts with SIGINT ignored, the recorder rightly keeps ignoring it, and the test would hang.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize(
     ("signum", "return_code"), [(signal.SIGINT, 130), (signal.SIGTERM, 143)], ids=["ctrl-c", "sigterm"]
@@ -193,7 +224,9 @@ def test_an_interrupt_keeps_the_finished_episodes(tmp_path, signum, return_code)
     command = [str(Path(sys.executable).parent / "mantis-record"), "--task", "FetchReach-v4"]
     command += ["--episodes", "500", "--root", str(root)]
     with log_path.open("w") as log:
-        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=log)
+        process = subprocess.Popen(
+            command, stdout=subprocess.DEVNULL, stderr=log, preexec_fn=_ctrl_c_as_in_a_terminal
+        )
         deadline = time.monotonic() + 180
         while time.monotonic() < deadline and process.poll() is None:
             done = [int(n) for n in re.findall(r"\|\s*(\d+)/500", log_path.read_text())]

@@ -12,7 +12,8 @@ Interrupt safety: the dataset is written into a hidden staging folder next to ``
 SIGTERM (`Terminated`, what ``timeout`` and job schedulers send) the unfinished episode is dropped, the finished
 ones are finalized and moved to ``root`` (nothing is left if none had finished), and the interrupt is re-raised
 (exit code 130, or 143 for SIGTERM). Either signal during ``add_frame``, ``save_episode`` or the final clean-up is
-held until that is done. Any other exception discards the staging folder and leaves nothing.
+held until that is done. A signal the process was started with ignored (SIGINT under ``nohup`` or a shell's ``&``)
+stays ignored throughout. Any other exception discards the staging folder and leaves nothing.
 """
 
 import argparse
@@ -76,7 +77,7 @@ def _raise_terminated(signum, frame):
 @contextlib.contextmanager
 def _sigterm_interrupts():
     """Turn SIGTERM inside the block into `Terminated`, so that it stops a recording as Ctrl-C does."""
-    if not _in_main_thread():
+    if not _in_main_thread() or signal.getsignal(signal.SIGTERM) is signal.SIG_IGN:
         yield
         return
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
@@ -96,6 +97,7 @@ def _interrupts_deferred():
     previous = {
         signum: signal.signal(signum, lambda signum, _: received.append(signum))
         for signum in (signal.SIGINT, signal.SIGTERM)
+        if signal.getsignal(signum) is not signal.SIG_IGN
     }
     try:
         yield
