@@ -227,14 +227,19 @@ def test_an_interrupt_keeps_the_finished_episodes(tmp_path, signum, return_code)
         process = subprocess.Popen(
             command, stdout=subprocess.DEVNULL, stderr=log, preexec_fn=_ctrl_c_as_in_a_terminal
         )
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline and process.poll() is None:
-            done = [int(n) for n in re.findall(r"\|\s*(\d+)/500", log_path.read_text())]
-            if done and max(done) >= 2:
-                break
-            time.sleep(0.2)
-        process.send_signal(signum)
-        assert process.wait(timeout=120) == return_code, log_path.read_text()[-2000:]
+        try:
+            deadline = time.monotonic() + 180
+            while time.monotonic() < deadline and process.poll() is None:
+                done = [int(n) for n in re.findall(r"\|\s*(\d+)/500", log_path.read_text())]
+                if done and max(done) >= 2:
+                    break
+                time.sleep(0.2)
+            process.send_signal(signum)
+            assert process.wait(timeout=120) == return_code, log_path.read_text()[-2000:]
+        finally:
+            if process.poll() is None:  # a failed test leaves no recorder running on
+                process.kill()
+                process.wait()
 
     dataset = LeRobotDataset("local/dataset", root=root)
     assert 2 <= dataset.num_episodes < 500
