@@ -184,7 +184,7 @@ def test_error_mid_recording_leaves_nothing(tmp_path, monkeypatch):
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
 def test_a_signal_the_process_ignores_does_not_stop_a_recording(tmp_path, monkeypatch, signum):
-    """Started with SIGINT ignored (`nohup`, a shell's `&`), the recorder ignores it inside `add_frame` too."""
+    """Started with SIGINT ignored (a script's `... &` job), the recorder ignores it inside `add_frame` too."""
     add_frame = LeRobotDataset.add_frame
     sent = []
 
@@ -207,8 +207,10 @@ def test_a_signal_the_process_ignores_does_not_stop_a_recording(tmp_path, monkey
 
 
 def _ctrl_c_as_in_a_terminal():
-    """Give the recorder Ctrl-C's default disposition, as a terminal's foreground job has it: a shell's background job
-    (`make test &`, `nohup`) starts with SIGINT ignored, the recorder rightly keeps ignoring it, and the test would hang.
+    """Give the recorder Ctrl-C's default disposition, as a terminal's foreground job has it.
+
+    A script's background job (`make test &`) starts with SIGINT ignored; the recorder rightly keeps ignoring it,
+    and the test would hang.
     """
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 

@@ -12,7 +12,7 @@ Interrupt safety: the dataset is written into a hidden staging folder next to ``
 SIGTERM (`Terminated`, what ``timeout`` and job schedulers send) the unfinished episode is dropped, the finished
 ones are finalized and moved to ``root`` (nothing is left if none had finished), and the interrupt is re-raised
 (exit code 130, or 143 for SIGTERM). Either signal during ``add_frame``, ``save_episode`` or the final clean-up is
-held until that is done. A signal the process was started with ignored (SIGINT under ``nohup`` or a shell's ``&``)
+held until that is done. A signal the process was started with ignored (SIGINT in a script's ``... &`` job)
 stays ignored throughout. Any other exception discards the staging folder and leaves nothing.
 """
 
