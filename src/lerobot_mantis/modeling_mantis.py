@@ -17,7 +17,7 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.constants import ACTION, OBS_STATE
 from torch import Tensor
 
-from lerobot_mantis.checkpoint.files import check_checkpoint
+from lerobot_mantis.checkpoint.files import check_checkpoint, check_weight_shapes, refuse_non_finite
 from lerobot_mantis.checkpoint.model_card import mantis_model_card, redact_local_paths
 from lerobot_mantis.configuration_mantis import MantisConfig
 from lerobot_mantis.inference.ate import AdaptiveSchedule
@@ -360,6 +360,14 @@ class MantisPolicy(PreTrainedPolicy):
             language_loss = self.backbone.language_loss(self._language_dataset().sample(size))
             terms.append(self.config.language_weight * language_loss)
             parts["loss_lang"] = language_loss.item()
+        losses = {key: value for key, value in parts.items() if key.startswith("loss_")}
+        if not all(map(math.isfinite, losses.values())):
+            raise FloatingPointError(
+                f"The training loss is not finite ({', '.join(f'{k}={v:.4g}' for k, v in losses.items())}): the "
+                "training diverged. Stopped before this step changes the weights, so the checkpoints saved so far "
+                f"are intact; train again with a lower --policy.optimizer_lr (now {self.config.optimizer_lr:g}) or "
+                f"--policy.optimizer_grad_clip_norm (now {self.config.optimizer_grad_clip_norm:g})."
+            )
         return sum(terms), parts
 
     def _language_dataset(self) -> ConversationDataset:
@@ -555,9 +563,19 @@ class MantisPolicy(PreTrainedPolicy):
 
     @classmethod
     def _load_as_safetensor(cls, model, model_file: str, map_location: str, strict: bool):
-        """LeRobot's weight loading, after checking the checkpoint folder (see checkpoint/files.py)."""
+        """LeRobot's weight loading, between checks of the checkpoint folder and of the loaded weights (see
+        checkpoint/files.py)."""
         check_checkpoint(Path(model_file), model.config)
-        return super()._load_as_safetensor(model, model_file, map_location, strict)
+        shapes = {key: value.shape for key, value in model.state_dict().items()}
+        check_weight_shapes(Path(model_file), shapes, model.config)
+        model = super()._load_as_safetensor(model, model_file, map_location, strict)
+        refuse_non_finite(model.state_dict().items(), model_file)
+        return model
+
+    def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
+        """LeRobot's save, refusing NaN/inf weights (a diverged training) before anything is written."""
+        refuse_non_finite((state_dict or self.state_dict()).items(), f"The policy saved to {save_directory}")
+        super()._save_pretrained(save_directory, state_dict=state_dict)
 
     def push_model_to_hub(self, cfg, *args, **kwargs):
         """LeRobot's end-of-training push, with the train config's absolute local paths redacted."""

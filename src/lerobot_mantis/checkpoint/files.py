@@ -2,8 +2,11 @@
 a safetensors, JSON or `load_state_dict` traceback, or an evaluation that silently runs on un-normalised inputs."""
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
 
+import draccus
+import torch
 from huggingface_hub.constants import CONFIG_NAME
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.utils.constants import (
@@ -13,6 +16,17 @@ from lerobot.utils.constants import (
 )
 from safetensors import SafetensorError, safe_open
 
+# Config fields that say where and how a policy runs, not what it is: they may differ from the checkpoint's.
+RUNTIME_FIELDS = {
+    "device",
+    "pretrained_path",
+    "use_amp",
+    "push_to_hub",
+    "repo_id",
+    "private",
+    "tags",
+    "license",
+}
 # The saved processors next to the weights and the step each must hold for the policy to see what it was trained on.
 NORMALIZING_STEPS = {
     f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json": "normalizer_processor",
@@ -20,14 +34,12 @@ NORMALIZING_STEPS = {
 }
 
 
-def read_json(path: Path) -> dict:
-    """The JSON object in `path`, or a ValueError naming the file."""
+def read_json(path: Path, fix: str = "restore it from the training run's checkpoint folder") -> dict:
+    """The JSON object in `path`, or a ValueError naming the file and `fix`."""
     try:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ValueError(
-            f"{path} is not valid JSON ({error}): restore it from the training run's checkpoint folder."
-        ) from error
+        raise ValueError(f"{path} is not valid JSON ({error}): {fix}.") from error
 
 
 def check_weights_file(model_file: Path) -> None:
@@ -42,6 +54,32 @@ def check_weights_file(model_file: Path) -> None:
         ) from error
 
 
+def refuse_non_finite(tensors: Iterable[tuple[str, torch.Tensor]], where: str) -> None:
+    """Refuse weights with NaN or inf values (a diverged training), naming the first such tensor; `where` says
+    whose weights they are. `tensors` (on one device) is consumed one at a time, with one device sync at the end."""
+    names, counts = [], []
+    for name, tensor in tensors:
+        if tensor.is_floating_point() and tensor.numel():
+            names.append(name)
+            counts.append((~tensor.isfinite()).sum())
+    if not names:
+        return
+    bad = [(name, count) for name, count in zip(names, torch.stack(counts).tolist(), strict=True) if count]
+    if bad:
+        name, count = bad[0]
+        raise ValueError(
+            f"{where} holds NaN or inf weights: '{name}' has {count} non-finite values, and {len(bad)} of "
+            f"{len(names)} tensors have some. The training diverged before they were saved: use an earlier "
+            "checkpoint, or train again with a lower --policy.optimizer_lr."
+        )
+
+
+def check_finite_weights(model_file: Path) -> None:
+    """Refuse a `model.safetensors` holding NaN or inf weights; reads one tensor at a time."""
+    with safe_open(model_file, framework="pt") as weights:
+        refuse_non_finite(((key, weights.get_tensor(key)) for key in weights.keys()), str(model_file))
+
+
 def check_action_size(folder: Path, config: PreTrainedConfig) -> None:
     """Refuse weights trained for another action size than the dataset/env's, which LeRobot puts in `config`."""
     if not (folder / CONFIG_NAME).is_file():
@@ -54,6 +92,46 @@ def check_action_size(folder: Path, config: PreTrainedConfig) -> None:
             f"'{ACTION}' has {size}: fine-tune on a dataset with the same action space, or train a new policy "
             "(--policy.type=mantis) on this one."
         )
+
+
+def config_changes(folder: Path, config: PreTrainedConfig) -> dict[str, tuple]:
+    """{field: (value in `config`, value in the folder's config.json)} for the fields that differ, besides the
+    device and the path it was loaded from."""
+    if not (folder / CONFIG_NAME).is_file():
+        return {}
+    saved = read_json(folder / CONFIG_NAME)
+    current = json.loads(json.dumps(draccus.encode(config)))
+    return {
+        key: (current[key], saved[key])
+        for key in saved.keys() & current.keys() - RUNTIME_FIELDS
+        if current[key] != saved[key]
+    }
+
+
+def check_weight_shapes(model_file: Path, shapes: dict[str, torch.Size], config: PreTrainedConfig) -> None:
+    """Refuse weights of other shapes than the policy `config` builds (`shapes`, its state dict's), naming the
+    config fields that differ from the checkpoint's: an architecture field overridden at evaluation or fine-tune."""
+    with safe_open(model_file, framework="pt") as weights:
+        saved = {key: tuple(weights.get_slice(key).get_shape()) for key in weights.keys()}
+    wrong = [key for key in saved if key in shapes and tuple(shapes[key]) != saved[key]]
+    if not wrong:
+        return
+    key = wrong[0]
+    changes = config_changes(model_file.parent, config)
+    changed = ", ".join(
+        f"{name}={value!r} (checkpoint: {was!r})" for name, (value, was) in sorted(changes.items())
+    )
+    overrides = " ".join(f"--policy.{name}" for name in sorted(changes))
+    raise ValueError(
+        f"The checkpoint {model_file.parent} does not fit the policy this config builds: '{key}' is {saved[key]} "
+        f"in {model_file.name} but {tuple(shapes[key])} here ({len(wrong)} tensors differ). "
+        + (
+            f"The config differs from the checkpoint's {CONFIG_NAME} in {changed}: these set the shape of the "
+            f"weights, so drop the override ({overrides}) or train a new policy with them."
+            if changes
+            else f"Its {CONFIG_NAME} does not describe these weights: restore it from the training run."
+        )
+    )
 
 
 def check_saved_processors(folder: Path) -> None:

@@ -25,6 +25,7 @@ reaches the frozen rows again.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -141,13 +142,27 @@ def _decay_trainable_rows(optimizer: torch.optim.Optimizer, args, kwargs) -> Non
                     param[start:stop].mul_(factor)
 
 
+def _refuse_non_finite_gradients(optimizer: torch.optim.Optimizer, args, kwargs) -> None:
+    """Step pre-hook: stop a diverged training before a NaN/inf gradient reaches the weights (one device sync; the
+    max-abs norm is finite exactly when every gradient value is)."""
+    grads = [p.grad for group in optimizer.param_groups for p in group["params"] if p.grad is not None]
+    if grads and not torch.isfinite(torch.nn.utils.get_total_norm(grads, norm_type=math.inf)):
+        raise FloatingPointError(
+            "A gradient has NaN or inf values although the loss was finite: the training diverged. Stopped before "
+            "the optimizer step, so the weights and the checkpoints saved so far are intact; train again with a "
+            "lower --policy.optimizer_lr or --policy.optimizer_grad_clip_norm."
+        )
+
+
 @OptimizerConfig.register_subclass("mantis_adamw")
 @dataclass
 class MantisAdamWConfig(AdamWConfig):
-    """AdamW whose row-masked param groups get their decoupled decay on the trainable rows only (the Mantis preset)."""
+    """AdamW whose row-masked param groups get their decoupled decay on the trainable rows only (the Mantis preset),
+    and which refuses to step on a non-finite gradient."""
 
     def build(self, params: OptimizerParams) -> torch.optim.Optimizer:
         optimizer = super().build(params)
+        optimizer.register_step_pre_hook(_refuse_non_finite_gradients)
         optimizer.register_step_pre_hook(_decay_trainable_rows)
         return optimizer
 
