@@ -16,6 +16,7 @@ from lerobot.configs.types import NormalizationMode
 from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
+from lerobot_mantis.config_errors import raise_for_draccus
 from lerobot_mantis.training.stages import MantisAdamWConfig, get_stage
 
 PAPER_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
@@ -23,6 +24,34 @@ PAPER_SANA = "Efficient-Large-Model/Sana_600M_512px_diffusers"
 INFERENCE_MODES = ("chunk", "temporal_ensemble", "adaptive")
 DTYPES = ("float32", "bfloat16")
 INSTRUCTION_SOURCES = ("last_layer", "embedding")
+# Counts and sizes that must be >= 1: with 0 the policy builds, then fails deep inside a step (an empty action
+# queue, an empty dataset index, a division by zero in the sampler).
+POSITIVE_FIELDS = (
+    "chunk_size",
+    "n_action_steps",
+    "primary_image_size",
+    "wrist_image_size",
+    "min_pixels",
+    "max_pixels",
+    "max_instruction_tokens",
+    "num_latent_queries",
+    "num_action_queries",
+    "num_gap_queries",
+    "max_gap",
+    "dvf_image_size",
+    "connector_num_layers",
+    "connector_num_heads",
+    "connector_intermediate_size",
+    "dvf_num_inference_steps",
+    "action_head_hidden_size",
+    "action_head_num_layers",
+    "action_head_num_heads",
+    "action_num_train_timesteps",
+    "action_num_inference_steps",
+    "repeated_diffusion_steps",
+    "language_max_tokens",
+)
+PROBABILITY_FIELDS = ("camera_dropout", "condition_dropout")
 
 
 @PreTrainedConfig.register_subclass("mantis")
@@ -59,6 +88,10 @@ class MantisConfig(PreTrainedConfig):
     gripper_threshold: float = 0.5
     gripper_value_at_or_above: float = -1.0
     gripper_value_below: float = 1.0
+
+    # Frame rate of the training data, recorded by lerobot-train. lerobot-eval on a Fetch env of another rate is
+    # refused (the chunks would play too fast or too slow); --policy.dataset_fps=<env fps> evaluates anyway.
+    dataset_fps: int | None = None
 
     # Added to the state's std when normalising (LeRobot's normalizer eps, 1e-8 by default): a dimension that hardly
     # moves in the data (std ~1e-4) would turn any deviation at evaluation into a huge input.
@@ -104,6 +137,9 @@ class MantisConfig(PreTrainedConfig):
     connector_num_layers: int = 12
     connector_num_heads: int = 32
     connector_intermediate_size: int = 8192
+    # Sana / DC-AE: `from_pretrained(<name>, subfolder="transformer" / "vae")` unless the `*_config` dict is given.
+    # A name may be a folder shipped in lerobot_mantis/pretrained/ (e.g. the tiny preset's DC-AE, pretrained on
+    # Fetch frames by `mantis-pretrain-vae`).
     sana_name: str | None = PAPER_SANA
     sana_config: dict | None = None
     vae_name: str | None = PAPER_SANA
@@ -190,10 +226,19 @@ class MantisConfig(PreTrainedConfig):
 
     def __post_init__(self):
         super().__post_init__()
+        try:
+            self._validate()
+        except ValueError as error:
+            raise_for_draccus(error)
+            raise
+
+    def _validate(self) -> None:
+        """Every field in range and consistent with the others (a ValueError naming the field and the fix)."""
+        self._validate_sizes()
         self._validate_inference()
         self._validate_action_paths()
         if self.dtype not in DTYPES:
-            raise ValueError(f"dtype must be one of {DTYPES}, got {self.dtype!r}.")
+            raise ValueError(f"--policy.dtype must be one of {DTYPES}, got {self.dtype!r}.")
         if not 1 <= self.gap <= self.max_gap:
             raise ValueError(
                 f"The foresight gap ({self.gap}) must lie in 1..max_gap ({self.max_gap}): "
@@ -203,13 +248,32 @@ class MantisConfig(PreTrainedConfig):
             raise ValueError("Set either --policy.vlm_name (pretrained backbone) or --policy.vlm_config.")
         self._validate_stage()
 
+    def _validate_sizes(self) -> None:
+        """Counts and sizes positive, the executed steps within the chunk, the sampler's steps within its schedule,
+        probabilities in [0, 1]."""
+        for name in POSITIVE_FIELDS:
+            value = getattr(self, name)
+            if value < 1:
+                raise ValueError(f"--policy.{name} must be an integer >= 1, got {value}.")
+        bounded = {
+            "n_action_steps": ("chunk_size", self.chunk_size),
+            "action_num_inference_steps": ("action_num_train_timesteps", self.action_num_train_timesteps),
+            "min_pixels": ("max_pixels", self.max_pixels),
+        }
+        for name, (bound, limit) in bounded.items():
+            if getattr(self, name) > limit:
+                raise ValueError(
+                    f"--policy.{name} must lie in 1..{bound} ({limit}), got {getattr(self, name)}: lower "
+                    f"--policy.{name} or raise --policy.{bound}."
+                )
+        if self.dataset_fps is not None and self.dataset_fps < 1:
+            raise ValueError(f"--policy.dataset_fps must be an integer >= 1 or null, got {self.dataset_fps}.")
+        for name in PROBABILITY_FIELDS:
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"--policy.{name} is a probability in [0, 1], got {getattr(self, name)}.")
+
     def _validate_inference(self) -> None:
         """Chunk execution, ATE and guidance options in range."""
-        if self.n_action_steps > self.chunk_size:
-            raise ValueError(
-                f"n_action_steps ({self.n_action_steps}) cannot exceed chunk_size ({self.chunk_size}): "
-                "lower --policy.n_action_steps or raise --policy.chunk_size."
-            )
         if self.inference_mode not in INFERENCE_MODES:
             raise ValueError(
                 f"--policy.inference_mode must be one of {INFERENCE_MODES}, got {self.inference_mode!r}."
@@ -285,8 +349,6 @@ class MantisConfig(PreTrainedConfig):
             raise ValueError(f"--policy.language_loss_weight must be >= 0, got {self.language_loss_weight}.")
         if self.language_batch_size is not None and self.language_batch_size < 1:
             raise ValueError(f"--policy.language_batch_size must be >= 1, got {self.language_batch_size}.")
-        if self.language_max_tokens < 1:
-            raise ValueError(f"--policy.language_max_tokens must be >= 1, got {self.language_max_tokens}.")
         if self.language_weight > 0:
             if not stage.train_llm:
                 raise ValueError(

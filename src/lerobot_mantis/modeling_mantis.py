@@ -95,6 +95,8 @@ class MantisPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         dataset_meta = kwargs.get("dataset_meta")
+        if dataset_meta is not None:  # training: the checkpoint records the rate its chunks are meant for
+            config.dataset_fps = dataset_meta.fps
         # Fine-tuning keeps the checkpoint's input features, so the dataset's state may differ from them.
         if config.use_state and dataset_meta is not None and OBS_STATE in dataset_meta.features:
             size = dataset_meta.features[OBS_STATE]["shape"][0]

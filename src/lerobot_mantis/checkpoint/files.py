@@ -94,17 +94,24 @@ def check_action_size(folder: Path, config: PreTrainedConfig) -> None:
         )
 
 
+def _comparable(value):
+    """`value` without the private keys that diffusers adds to its configs (``_use_default_values`` is a set)."""
+    if isinstance(value, dict):
+        return {key: _comparable(item) for key, item in value.items() if not key.startswith("_")}
+    return value
+
+
 def config_changes(folder: Path, config: PreTrainedConfig) -> dict[str, tuple]:
     """{field: (value in `config`, value in the folder's config.json)} for the fields that differ, besides the
-    device and the path it was loaded from."""
+    ones that say where and how the policy runs (`RUNTIME_FIELDS`)."""
     if not (folder / CONFIG_NAME).is_file():
         return {}
     saved = read_json(folder / CONFIG_NAME)
     current = json.loads(json.dumps(draccus.encode(config)))
     return {
         key: (current[key], saved[key])
-        for key in saved.keys() & current.keys() - RUNTIME_FIELDS
-        if current[key] != saved[key]
+        for key in (saved.keys() & current.keys()) - RUNTIME_FIELDS
+        if _comparable(current[key]) != _comparable(saved[key])
     }
 
 
@@ -121,16 +128,17 @@ def check_weight_shapes(model_file: Path, shapes: dict[str, torch.Size], config:
     changed = ", ".join(
         f"{name}={value!r} (checkpoint: {was!r})" for name, (value, was) in sorted(changes.items())
     )
-    overrides = " ".join(f"--policy.{name}" for name in sorted(changes))
+    explanation = (
+        f"This config differs from the checkpoint's {CONFIG_NAME} in {changed}. A trained checkpoint keeps its "
+        "architecture (sizes, layer and token counts, chunk_size): drop the override of such a field, or train a "
+        "new policy with it."
+        if changes
+        else f"Its {CONFIG_NAME} does not describe these weights: restore it from the training run."
+    )
     raise ValueError(
         f"The checkpoint {model_file.parent} does not fit the policy this config builds: '{key}' is {saved[key]} "
-        f"in {model_file.name} but {tuple(shapes[key])} here ({len(wrong)} tensors differ). "
-        + (
-            f"The config differs from the checkpoint's {CONFIG_NAME} in {changed}: these set the shape of the "
-            f"weights, so drop the override ({overrides}) or train a new policy with them."
-            if changes
-            else f"Its {CONFIG_NAME} does not describe these weights: restore it from the training run."
-        )
+        f"in {model_file.name} but {tuple(shapes[key])} here ({len(wrong)} of {len(saved)} tensors differ). "
+        + explanation
     )
 
 

@@ -18,6 +18,7 @@ stays ignored throughout. Any other exception discards the staging folder and le
 
 import argparse
 import contextlib
+import fcntl
 import shutil
 import signal
 import sys
@@ -137,20 +138,14 @@ def staged_dataset(root: Path, repo_id: str, fps: int, features: dict):
     exception in the block leaves nothing. SIGTERM raises `Terminated` in the block. Finalizing (which also stops the
     image-writer threads), the move to `root` and removing the staging folder hold Ctrl-C and SIGTERM.
     """
-    if root.exists():
-        raise FileExistsError(
-            f"{root} already exists. LeRobotDataset.create needs a new folder: pass another --root, "
-            "or delete the old dataset first."
-        )
-    with _sigterm_interrupts():
+    _check_new_root(root)
+    with _sigterm_interrupts(), _root_lock(root):
+        _check_new_root(root)  # again, now that no other recorder can be writing it
         try:
-            root.parent.mkdir(parents=True, exist_ok=True)
             staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
         except OSError as error:
-            raise RecordingError(
-                f"Cannot write the dataset to {root} ({error.strerror or error}): pass a --root in a folder you "
-                "can write to."
-            ) from error
+            raise _unwritable(root, error) from error
+        kept = False
         try:
             dataset = LeRobotDataset.create(
                 repo_id,
@@ -169,10 +164,57 @@ def staged_dataset(root: Path, repo_id: str, fps: int, features: dict):
                 with _interrupts_deferred():
                     dataset.finalize()
                     if completed and dataset.num_episodes > 0:
-                        (staging / "dataset").rename(root)
+                        try:
+                            (staging / "dataset").rename(root)
+                        except OSError as error:
+                            kept = True
+                            raise RecordingError(
+                                f"Could not move the recorded dataset to {root} ({error.strerror or error}); its "
+                                f"{dataset.num_episodes} episodes are kept in {staging / 'dataset'}: move that "
+                                "folder to a new --root."
+                            ) from error
         finally:
-            with _interrupts_deferred():
-                shutil.rmtree(staging, ignore_errors=True)
+            if not kept:
+                with _interrupts_deferred():
+                    shutil.rmtree(staging, ignore_errors=True)
+
+
+def _check_new_root(root: Path) -> None:
+    if root.exists():
+        raise FileExistsError(
+            f"{root} already exists. LeRobotDataset.create needs a new folder: pass another --root, "
+            "or delete the old dataset first."
+        )
+
+
+def _unwritable(root: Path, error: OSError) -> RecordingError:
+    return RecordingError(
+        f"Cannot write the dataset to {root} ({error.strerror or error}): pass a --root in a folder you can write to."
+    )
+
+
+@contextlib.contextmanager
+def _root_lock(root: Path):
+    """Hold an exclusive lock on recording into `root` (a lock file next to it), or refuse if another recorder
+    holds it. The lock goes with the process, so a killed recorder leaves none behind; the file is removed after
+    the dataset is in place, and a recorder that opened it before then finds `root` already there."""
+    lock_path = root.parent / f".{root.name}.lock"
+    try:
+        root.parent.mkdir(parents=True, exist_ok=True)
+        lock = lock_path.open("a")
+    except OSError as error:
+        raise _unwritable(root, error) from error
+    with lock:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RecordingError(
+                f"Another recorder is writing {root} right now: wait for it to finish, or pass another --root."
+            ) from None
+        try:
+            yield
+        finally:
+            lock_path.unlink(missing_ok=True)
 
 
 def _record_episode(env: FetchPixelObservation, expert, dataset: LeRobotDataset, seed: int) -> bool:
@@ -214,8 +256,8 @@ def _record_episodes(
     return episodes_run, successes, None
 
 
-def _check_request(task: str, instruction_set: str, episodes: int) -> None:
-    """A known task, an instruction set it records, and a positive episode count."""
+def _check_request(task: str, instruction_set: str, episodes: int, seed: int) -> None:
+    """A known task, an instruction set it records, a positive episode count and a seed gymnasium accepts."""
     check_task(task)
     check_instruction_set(instruction_set, task)
     if task in MULTI_OBJECT_TASKS and instruction_set != "id":
@@ -225,6 +267,8 @@ def _check_request(task: str, instruction_set: str, episodes: int) -> None:
         )
     if episodes <= 0:
         raise ValueError(f"episodes must be a positive number of episodes to run, got {episodes}.")
+    if seed < 0:
+        raise ValueError(f"seed must be >= 0 (gymnasium seeds are non-negative), got {seed}.")
 
 
 def record_dataset(
@@ -246,7 +290,7 @@ def record_dataset(
     `expert_success_rate` and `seconds`. See the module docstring for what an interrupt leaves behind.
     """
     root = Path(root)
-    _check_request(task, instruction_set, episodes)
+    _check_request(task, instruction_set, episodes, seed)
     repo_id = repo_id or f"local/{root.name}"
     env_cfg = FetchEnv(
         task=task,
@@ -305,6 +349,15 @@ def report_recording(program: str, record) -> int:
     return 0
 
 
+def _seed(text: str) -> int:
+    """An episode seed from the command line: gymnasium takes non-negative integers only."""
+    if not text.isdigit():
+        raise argparse.ArgumentTypeError(
+            f"must be an integer >= 0 (gymnasium seeds are non-negative), got {text}"
+        )
+    return int(text)
+
+
 def recording_parser(
     program: str, description: str, default_task: str, task_help: str
 ) -> argparse.ArgumentParser:
@@ -314,7 +367,7 @@ def recording_parser(
     parser.add_argument("--episodes", type=int, required=True, help="scripted expert episodes to run")
     parser.add_argument("--root", type=Path, required=True, help="new folder for the dataset")
     parser.add_argument(
-        "--seed", type=int, default=0, help="seed of the first episode (default: %(default)s)"
+        "--seed", type=_seed, default=0, help="seed of the first episode, >= 0 (default: %(default)s)"
     )
     parser.add_argument("--repo-id", default=None, help="dataset repo id (default: local/<root name>)")
     parser.add_argument("--keep-failures", action="store_true", help="also keep unsuccessful episodes")

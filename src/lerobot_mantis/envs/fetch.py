@@ -16,10 +16,12 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
-from lerobot.configs import FeatureType, PolicyFeature
+from lerobot.configs import FeatureType, PolicyFeature, parser
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
+from lerobot_mantis.config_errors import raise_for_draccus
 from lerobot_mantis.envs.instructions import check_instruction_set, instruction_for
 
 HIDDEN_GEOM_GROUP = 3  # MuJoCo renders geom groups 0-2 by default
@@ -104,15 +106,52 @@ def check_task(task: str) -> None:
         )
 
 
-class FetchPixelObservation(gym.ObservationWrapper):
+def check_action(action, space: gym.spaces.Box) -> None:
+    """Refuse an action MuJoCo cannot simulate: another shape than `space`'s, or NaN/inf values (MuJoCo would
+    reset the simulation mid-episode and the episode would go on from there)."""
+    action = np.asarray(action)
+    if action.shape != space.shape:
+        raise ValueError(
+            f"The Fetch env takes actions of shape {space.shape} (dx, dy, dz, gripper), got {action.shape}."
+        )
+    if not np.isfinite(action).all():
+        raise ValueError(
+            f"The action {action.tolist()} has NaN or inf values: a Fetch env takes finite values (clipped to "
+            f"[{space.low[0]:g}, {space.high[0]:g}]). Check the policy that produced it (a diverged checkpoint "
+            "gives NaN actions)."
+        )
+
+
+def check_policy_fps(env_fps: int) -> None:
+    """Refuse to evaluate the policy named by ``--policy.path`` (how lerobot-eval finds it) on an env of another
+    frame rate than its training data's (`dataset_fps`, recorded by lerobot-train): its chunks would play too fast
+    or too slow. Skipped for a policy that recorded none, and in lerobot-train, whose dataset sets the rate."""
+    policy_path = parser.get_path_arg("policy")
+    if policy_path is None or parser.get_cli_overrides("dataset"):
+        return
+    overrides = parser.get_yaml_overrides("policy") + (parser.get_cli_overrides("policy") or [])
+    trained_fps = getattr(
+        PreTrainedConfig.from_pretrained(policy_path, cli_overrides=overrides), "dataset_fps", None
+    )
+    if trained_fps is not None and trained_fps != env_fps:
+        raise ValueError(
+            f"The policy {policy_path} was trained on {trained_fps} fps data but this Fetch env runs at {env_fps} "
+            f"fps, so its action chunks would play {env_fps / trained_fps:.2g}x as fast as in its data. Train on "
+            f"data recorded at {env_fps} fps (mantis-record records at the env's rate), or pass "
+            f"--policy.dataset_fps={env_fps} to evaluate it anyway."
+        )
+
+
+class FetchPixelObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     """Replaces Fetch's state dict by front/wrist camera images plus a float32 state, and adds an instruction.
 
     The raw gymnasium-robotics observation dict of the latest step is kept in `last_raw_observation`
     for scripted experts. GL contexts are only created by the first reset, so building the env in a parent
-    process (AsyncVectorEnv probes one for its spaces) opens none there.
+    process (AsyncVectorEnv probes one for its spaces) opens none there. Non-finite actions are refused.
     """
 
     def __init__(self, env: gym.Env, wrist_size: int = 64, instruction_set: str = "id"):
+        gym.utils.RecordConstructorArgs.__init__(self, wrist_size=wrist_size, instruction_set=instruction_set)
         super().__init__(env)
         self.task = env.spec.id
         self.instruction_set = instruction_set
@@ -121,6 +160,8 @@ class FetchPixelObservation(gym.ObservationWrapper):
         self.task_description = "" if self.multi_object else instruction_for(self.task, 0, instruction_set)
         self.last_raw_observation: dict | None = None
         self.wrist_size = wrist_size
+        # The observation is the rendered frames: the only render mode that gives them is rgb_array.
+        self.metadata = {**env.metadata, "render_modes": ["rgb_array"]}
         self._wrist_renderer = None
         self._wrist_camera = None
 
@@ -156,6 +197,10 @@ class FetchPixelObservation(gym.ObservationWrapper):
             episode_seed = seed if seed is not None else int(self.np_random.integers(2**31))
             self.task_description = instruction_for(self.task, episode_seed, self.instruction_set)
         return observation, info
+
+    def step(self, action):
+        check_action(action, self.action_space)
+        return super().step(action)
 
     def observation(self, observation: dict) -> dict:
         """Render both cameras and build the flat state for the current simulator state."""
@@ -236,11 +281,11 @@ class FetchEnv(EnvConfig):
     instruction_set: str = "id"
 
     def __post_init__(self):
-        check_task(self.task)
-        check_instruction_set(self.instruction_set, self.task)
-        for name in ("front_size", "wrist_size", "episode_length"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}.")
+        try:
+            self._validate()
+        except ValueError as error:
+            raise_for_draccus(error)
+            raise
         camera_sizes = {"front": self.front_size, "wrist": self.wrist_size}
         self.features = {
             ACTION: PolicyFeature(type=FeatureType.ACTION, shape=(4,)),
@@ -255,6 +300,18 @@ class FetchEnv(EnvConfig):
             "agent_pos": OBS_STATE,
             **{f"pixels/{camera}": f"{OBS_IMAGES}.{camera}" for camera in camera_sizes},
         }
+
+    def _validate(self) -> None:
+        check_task(self.task)
+        check_instruction_set(self.instruction_set, self.task)
+        for name in ("front_size", "wrist_size", "episode_length", "fps"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"--env.{name} must be a positive integer, got {getattr(self, name)}.")
+
+    def create_envs(self, n_envs: int, use_async_envs: bool = False) -> dict:
+        """LeRobot's vector envs of this task, once the policy to evaluate is known to act at this env's rate."""
+        check_policy_fps(self.fps)
+        return super().create_envs(n_envs, use_async_envs)
 
     @property
     def gym_kwargs(self) -> dict:

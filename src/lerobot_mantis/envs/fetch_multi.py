@@ -26,7 +26,7 @@ import numpy as np
 from gymnasium_robotics.envs.fetch.fetch_env import MujocoFetchEnv
 from gymnasium_robotics.utils import rotations
 
-from lerobot_mantis.envs.fetch import FRONT_CAMERA_CONFIG, camera_axes, image_x
+from lerobot_mantis.envs.fetch import FRONT_CAMERA_CONFIG, camera_axes, check_action, image_x
 from lerobot_mantis.envs.instructions import (
     MULTI_OBJECT_INSTRUCTIONS,
     OBJECT_COLOURS,
@@ -294,6 +294,7 @@ class MultiObjectFetchEnv(MujocoFetchEnv):
 
     def step(self, action):
         """Fetch's step, with success judged for the instructed pair and the wrong-object outcome in `info`."""
+        check_action(action, self.action_space)
         observation, reward, terminated, truncated, info = super().step(action)
         positions = self._object_positions()
         instructed_object, instructed_destination = self._instructed

@@ -87,9 +87,16 @@ def _normalise_item(item: dict, where: str) -> tuple[list[dict], list[str], dict
 
 
 def _read_items(path: Path) -> list[dict]:
-    if path.suffix == ".jsonl":
-        return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    items = json.loads(path.read_text())
+    """The raw items of a .json (a list) or .jsonl (one per line) file; a ValueError naming the file if it does
+    not parse."""
+    try:
+        if path.suffix == ".jsonl":
+            return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+        items = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ValueError(
+            f"{path} is not valid JSON ({error}): it may be truncated; write it again (e.g. with mantis-scene-qa)."
+        ) from error
     if not isinstance(items, list):
         raise ValueError(f"{path}: expected a JSON list of conversations.")
     return items

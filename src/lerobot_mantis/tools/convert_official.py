@@ -38,6 +38,7 @@ import draccus
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.constants import ACTION
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 from torch import Tensor
 
@@ -91,7 +92,7 @@ def load_official_state_dict(path: str | Path) -> dict[str, Tensor]:
         index = path / "model.safetensors.index.json"
         if index.exists():
             shards = sorted(set(json.loads(index.read_text())["weight_map"].values()))
-            return {k: v for shard in shards for k, v in load_file(path / shard).items()}
+            return {k: v for shard in shards for k, v in _load_safetensors(path / shard).items()}
         for name in ("model.safetensors", "pytorch_model.bin", "model.pt"):
             if (path / name).exists():
                 return load_official_state_dict(path / name)
@@ -99,8 +100,18 @@ def load_official_state_dict(path: str | Path) -> dict[str, Tensor]:
             f"No checkpoint in {path}: expected model.safetensors(.index.json), pytorch_model.bin or model.pt."
         )
     if path.suffix == ".safetensors":
-        return load_file(path)
+        return _load_safetensors(path)
     return torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+
+
+def _load_safetensors(path: Path) -> dict[str, Tensor]:
+    """The tensors of a safetensors file, or a ValueError naming the file when it cannot be read."""
+    try:
+        return load_file(path)
+    except (SafetensorError, OSError) as error:
+        raise ValueError(
+            f"{path} cannot be read as safetensors ({error}): it is truncated or another format; download it again."
+        ) from error
 
 
 def _rename(key: str) -> str | None:
@@ -333,9 +344,15 @@ def main(argv: list[str] | None = None) -> int:
     cameras = dict(
         args.camera or [_camera("observation.images.image=512"), _camera("observation.images.image2=512")]
     )
-    converted = convert_official(
-        args.checkpoint, args.output, config, load_action_stats(args.norm_stats, args.unnorm_key), cameras
-    )
+    try:
+        converted = convert_official(
+            args.checkpoint, args.output, config, load_action_stats(args.norm_stats, args.unnorm_key), cameras
+        )
+    except (ValueError, KeyError, FileNotFoundError) as error:
+        message = (
+            error.args[0] if isinstance(error, KeyError) and error.args else error
+        )  # str() would quote it
+        parser.exit(2, f"mantis-convert-official: error: {message}\n")
     print(
         f"Wrote {args.output} (chunk {converted.chunk_size}, max_gap {converted.max_gap}, "
         f"DVF head {'kept' if converted.use_dvf else 'absent'}, gripper "
