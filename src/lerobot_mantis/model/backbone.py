@@ -246,11 +246,12 @@ class MantisBackbone(nn.Module):
     @staticmethod
     def _build_processor(config: MantisConfig) -> Qwen2_5_VLProcessor:
         if config.processor_name is None:
-            vocab = (config.vlm_config or {}).get("text_config", {}).get("vocab_size")
+            vlm_config = config.vlm_config or {}
             return build_offline_processor(
-                vocab_size=config.base_vocab_size or vocab,
+                vocab_size=config.base_vocab_size or vlm_config.get("text_config", {}).get("vocab_size"),
                 min_pixels=config.min_pixels,
                 max_pixels=config.max_pixels,
+                image_token_id=vlm_config.get("image_token_id"),
             )
         try:
             processor = AutoProcessor.from_pretrained(
@@ -268,7 +269,8 @@ class MantisBackbone(nn.Module):
         if config.base_vocab_size is None:
             config.base_vocab_size = embeddings.num_embeddings
         base = config.base_vocab_size
-        missing = [t for t in self.tokens.all_tokens if t not in tokenizer.get_vocab()]
+        vocab = tokenizer.get_vocab()  # built once: 0.2 s per call at Qwen's 151k entries
+        missing = [t for t in self.tokens.all_tokens if t not in vocab]
         if missing:
             # Fill the gap between the tokenizer and the embedding matrix so the new ids start at `base`.
             fillers = [f"<pad_token_{i}>" for i in range(len(tokenizer), base)]

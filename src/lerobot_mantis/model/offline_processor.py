@@ -3,8 +3,11 @@
 The real preset loads Qwen's own tokenizer and image processor from the hub. Offline, a byte-level BPE tokenizer is
 trained on a fixed in-code corpus (so the same ids come out on every machine), wrapped with Qwen's special tokens
 and a chat template that renders conversations exactly as Qwen2.5-VL's template does for text and image content.
+The special tokens sit at ids 0-6 (the tiny preset's VLM config), or, for a VLM config with Qwen2.5-VL's own ids
+(the base preset built from configs, `paper_parts`), at those ids after unused filler entries, as in Qwen's tokenizer.
 """
 
+import json
 from functools import cache
 
 from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
@@ -24,6 +27,32 @@ SPECIAL_TOKENS = (
     "<|image_pad|>",
     "<|video_pad|>",
 )
+# Qwen2.5-VL's special tokens in the order of their ids, from QWEN_FIRST_SPECIAL_ID on.
+QWEN_SPECIAL_TOKENS = (
+    "<|endoftext|>",
+    "<|im_start|>",
+    "<|im_end|>",
+    "<|object_ref_start|>",
+    "<|object_ref_end|>",
+    "<|box_start|>",
+    "<|box_end|>",
+    "<|quad_start|>",
+    "<|quad_end|>",
+    "<|vision_start|>",
+    "<|vision_end|>",
+    "<|vision_pad|>",
+    "<|image_pad|>",
+    "<|video_pad|>",
+    "<tool_call>",
+    "</tool_call>",
+    "<|fim_prefix|>",
+    "<|fim_middle|>",
+    "<|fim_suffix|>",
+    "<|fim_pad|>",
+    "<|repo_name|>",
+    "<|file_sep|>",
+)
+QWEN_FIRST_SPECIAL_ID = 151643
 
 # Qwen2.5-VL's template restricted to what Mantis sends: string or [{"type": "image"|"text"}] contents.
 CHAT_TEMPLATE = (
@@ -66,10 +95,37 @@ def _tokenizer_json(vocab_size: int) -> str:
     return tokenizer.to_str()
 
 
-def build_offline_processor(vocab_size: int, min_pixels: int, max_pixels: int) -> Qwen2_5_VLProcessor:
-    """Build a Qwen2.5-VL processor without any download; its tokenizer has at most `vocab_size` entries."""
+@cache
+def _qwen_layout_tokenizer_json(vocab_size: int) -> str:
+    """The offline tokenizer with Qwen2.5-VL's special-token ids: the trained entries, unused fillers up to
+    QWEN_FIRST_SPECIAL_ID (no merge produces them) and Qwen's special tokens after them."""
+    data = json.loads(_tokenizer_json(vocab_size))
+    entries = sorted(data["model"]["vocab"], key=data["model"]["vocab"].get)
+    entries = [entry for entry in entries if entry not in SPECIAL_TOKENS]
+    entries += [f"<|unused_{i}|>" for i in range(QWEN_FIRST_SPECIAL_ID - len(entries))]
+    data["model"]["vocab"] = {entry: i for i, entry in enumerate(entries)}
+    data["added_tokens"] = []
+    tokenizer = Tokenizer.from_str(json.dumps(data))
+    tokenizer.add_special_tokens(list(QWEN_SPECIAL_TOKENS))
+    return tokenizer.to_str()
+
+
+def build_offline_processor(
+    vocab_size: int, min_pixels: int, max_pixels: int, image_token_id: int | None = None
+) -> Qwen2_5_VLProcessor:
+    """Build a Qwen2.5-VL processor without any download; its tokenizer has at most `vocab_size` entries. The
+    special tokens take the ids of the tiny layout, or Qwen's when `image_token_id` (the VLM config's) is Qwen's."""
+    tiny_id = SPECIAL_TOKENS.index("<|image_pad|>")
+    qwen_id = QWEN_FIRST_SPECIAL_ID + QWEN_SPECIAL_TOKENS.index("<|image_pad|>")
+    if image_token_id not in (None, tiny_id, qwen_id):
+        raise ValueError(
+            f"The VLM config puts <|image_pad|> at id {image_token_id}, but the offline processor has it at "
+            f"{tiny_id} (tiny layout) or {qwen_id} (Qwen2.5-VL's): set --policy.processor_name to the processor "
+            "that VLM was trained with."
+        )
+    layout = _qwen_layout_tokenizer_json if image_token_id == qwen_id else _tokenizer_json
     tokenizer = PreTrainedTokenizerFast(
-        tokenizer_object=Tokenizer.from_str(_tokenizer_json(vocab_size)),
+        tokenizer_object=Tokenizer.from_str(layout(vocab_size)),
         eos_token="<|im_end|>",
         pad_token="<|endoftext|>",
         padding_side="left",
