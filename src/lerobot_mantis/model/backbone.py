@@ -218,6 +218,13 @@ class MantisBackbone(nn.Module):
         )
         self.vlm = self._build_vlm(config)
         self.processor = self._build_processor(config)
+        if self.processor.image_token_id != self.vlm.config.image_token_id:
+            # The image features would replace no token of the prompt, and the LLM would never see them.
+            raise ValueError(
+                f"The processor puts <|image_pad|> at id {self.processor.image_token_id} but the backbone's config "
+                f"expects {self.vlm.config.image_token_id}: use the processor of the same model "
+                "(--policy.processor_name)."
+            )
         self._add_meta_query_tokens(config)
         if config.gradient_checkpointing:
             self.vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
