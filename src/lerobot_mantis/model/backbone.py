@@ -228,6 +228,10 @@ class MantisBackbone(nn.Module):
         self._add_meta_query_tokens(config)
         if config.gradient_checkpointing:
             self.vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
+            # transformers also makes every input embedding's output require grad (for adapters and reentrant
+            # checkpoints), the ViT's patch embedding too: a frozen ViT was then backpropagated through, recomputed
+            # and its block inputs kept. The non-reentrant checkpoint needs no such input; the token embedding trains.
+            self.vlm.disable_input_require_grads()
         tokenizer = self.processor.tokenizer
         self.image_token_id = self.vlm.config.image_token_id
         self.latent_ids = tokenizer.convert_tokens_to_ids(self.tokens.latent)
