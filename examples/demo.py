@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> None:
             train_log,
             cwd=REPO,
         )
-        plot = plot_losses(train_log, output / "loss_curve.png")
+        prediction_type = json.loads(TINY_PRESET.read_text())["action_prediction_type"]
+        plot = plot_losses(train_log, output / "loss_curve.png", prediction_type)
         if plot:
             print(f"Loss curves: {plot}")
 

@@ -13,6 +13,7 @@ from lerobot_mantis.model.dvf_head import (
     SANA_600M_512PX_CONFIG,
     DVFHead,
 )
+from lerobot_mantis.tools.pretrain_dcae import TINY_VAE_CONFIG
 
 COND_DIM, CAPTION, IMAGE = 64, 128, 64
 B, NV, NQ = 3, 10, 6
@@ -25,8 +26,8 @@ def tiny_sana_config(caption_channels: int) -> dict:
 
 
 def tiny_vae_config() -> dict:
-    """The tiny preset's random-init DC-AE (f8, 32 latent channels)."""
-    return TINY_PRESET["vae_config"]
+    """The tiny preset's DC-AE architecture (f8, 32 latent channels), random-init."""
+    return TINY_VAE_CONFIG
 
 
 def make_head(seed: int = 0, **kwargs) -> DVFHead:

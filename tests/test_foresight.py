@@ -5,12 +5,16 @@ import json
 import pytest
 import torch
 import torch.nn.functional as F
+from lerobot.configs.types import FeatureType, PolicyFeature
+from lerobot.datasets import LeRobotDatasetMetadata
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.utils.constants import OBS_STATE
 from PIL import Image
-from policy_fixtures import inference_batch, tiny_config, train_batch
+from policy_fixtures import FRONT, WRIST, inference_batch, tiny_config, train_batch
 
 from lerobot_mantis.datagen.record import record_dataset
 from lerobot_mantis.modeling_mantis import MantisPolicy
-from lerobot_mantis.tools.foresight_eval import ProbeDecoder, psnr, run_foresight, ssim, untrained_like
+from lerobot_mantis.tools.foresight_eval import moving, psnr, run_foresight, ssim
 
 
 @pytest.fixture(scope="module")
@@ -40,15 +44,12 @@ def test_ssim_matches_the_closed_form_and_orders_degradations():
     assert ssim(noisy[1], image).item() == pytest.approx(ssim(image, noisy[1]).item(), abs=1e-6)
 
 
-def test_probe_decoder_recovers_a_linear_decoder():
-    g = torch.Generator().manual_seed(0)
-    truth = ProbeDecoder(torch.randn(4 * 9 + 1, 3 * 4 * 4, generator=g) * 0.02, factor=4)
-    truth.weight[-1] = 0.5  # bias: keeps the frames inside [0, 1], where the decoder is linear
-    latents = torch.randn(64, 4, 4, 4, generator=g)
-    frames = truth(latents)
-    fitted = ProbeDecoder.fit_latents(latents, frames, ridge=1e-8)
-    test = torch.randn(4, 4, 4, 4, generator=g)
-    assert torch.allclose(fitted(test), truth(test), atol=1e-4)
+def test_moving_frames_are_those_where_enough_pixels_change():
+    current = torch.full((3, 3, 64, 64), 0.5)
+    future = current.clone()
+    future[1, 0, :4, :6] += 0.2  # 24 of 4096 pixels change clearly: moving
+    future[2] += 0.05  # every pixel changes a little: lighting noise, not motion
+    assert moving(current, future).tolist() == [False, True, False]
 
 
 def test_future_frames_are_sampled_deterministically(policy):
@@ -123,36 +124,32 @@ def test_no_latents_without_save_predicted_video():
     assert policy.last_predicted_latents is None
 
 
-def test_untrained_twin_shares_only_the_frozen_vae(policy):
-    twin = untrained_like(policy, seed=1)
-    assert all(
-        torch.equal(a, b)
-        for a, b in zip(twin.dvf_head.vae.parameters(), policy.dvf_head.vae.parameters(), strict=True)
-    )
-    assert not torch.equal(twin.dvf_head.connector[1].weight, policy.dvf_head.connector[1].weight)
-
-
-def test_mantis_foresight_writes_grid_and_metrics(policy, tmp_path):
+def test_mantis_foresight_on_a_state_reading_checkpoint(tmp_path):
+    """The tool runs the checkpoint's own preprocessor, so a policy that reads the state works; its figures are
+    the predicted, persistence and DC-AE-ceiling PSNRs of the sampled frames."""
     root = tmp_path / "reach"
     record_dataset(
         "FetchReach-v4", episodes=3, root=root, episode_length=12, keep_failures=True, progress=False
     )
-    policy.save_pretrained(tmp_path / "policy")
-    report = run_foresight(tmp_path / "policy", root, tmp_path / "out", samples=2, steps=2)
-    grid = Image.open(report["grid"])
+    meta = LeRobotDatasetMetadata("local/reach", root=root)
+    torch.manual_seed(0)
+    config = tiny_config(use_state=True, dvf_num_inference_steps=2)
+    config.input_features = {key: config.input_features[key] for key in (FRONT, WRIST, OBS_STATE)}
+    config.input_features[OBS_STATE] = PolicyFeature(FeatureType.STATE, meta.features[OBS_STATE]["shape"])
+    policy = MantisPolicy(config)
+    preprocessor, postprocessor = make_pre_post_processors(config, dataset_stats=meta.stats)
+    for part in (policy, preprocessor, postprocessor):
+        part.save_pretrained(tmp_path / "policy")
+
+    report = run_foresight(tmp_path / "policy", root, tmp_path / "out", samples=4, steps=2, grid_rows=3)
     size = policy.config.dvf_image_size * 2
-    assert grid.size == (7 * size, 2 * size + 14)
+    assert Image.open(report["grid"]).size == (4 * size, 3 * size + 14)
     saved = json.loads((tmp_path / "out" / "metrics.json").read_text())
-    assert saved["episodes"] == [0, 2]
-    for name in ("trained", "untrained"):
-        assert set(saved[name]) >= {
-            "psnr",
-            "ssim",
-            "probe_psnr",
-            "probe_ssim",
-            "latent_mse",
-            "persistence_psnr",
-        }
-    # Same DC-AE and probe: the decoders' ceilings do not depend on the policy.
-    assert saved["trained"]["dcae_ceiling_psnr"] == saved["untrained"]["dcae_ceiling_psnr"]
-    assert saved["trained"]["probe_ceiling_psnr"] == saved["untrained"]["probe_ceiling_psnr"]
+    assert saved["episodes"] == [0, 1, 2]
+    assert saved["all"]["frames"] == 4 and 0 <= saved["moving"]["frames"] <= 4
+    everything = saved["all"]
+    assert everything["psnr_gain_over_persistence_db"] == pytest.approx(
+        everything["psnr"] - everything["persistence_psnr"], abs=1e-3
+    )
+    # The shipped DC-AE reconstructs the real future frame far better than an untrained DVF head predicts it.
+    assert everything["ceiling_psnr"] > everything["psnr"] + 5

@@ -64,6 +64,9 @@ def summarize_train_log(log_paths: list[Path]) -> dict:
     }
 
 
-def loss_plot(log_paths: list[Path], out_path: Path, title: str) -> str | None:
-    """Plot the losses of a lerobot-train run's logs to `out_path`; its path, or None when they have no loss line."""
-    return str(plot) if (plot := plot_losses(log_paths, out_path, title)) else None
+def loss_plot(log_paths: list[Path], out_path: Path, title: str, policy_config: Path) -> str | None:
+    """Plot the losses of a lerobot-train run's logs to `out_path`, the action loss named after the trained
+    policy's `action_prediction_type` (read from its `policy_config` json; only Mantis logs `loss_action`); its
+    path, or None when they have no loss line."""
+    prediction_type = json.loads(policy_config.read_text()).get("action_prediction_type", "epsilon")
+    return str(plot) if (plot := plot_losses(log_paths, out_path, prediction_type, title)) else None

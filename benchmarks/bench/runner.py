@@ -106,7 +106,9 @@ class Harness(Layout):
             "steps": self.budget.steps,
             "resumed_from_step": resumed_from,
             **summarize_train_log(logs),
-            "loss_plot": loss_plot(logs, run_dir / "loss_curve.png", run.name),
+            "loss_plot": loss_plot(
+                logs, run_dir / "loss_curve.png", run.name, last / "pretrained_model" / "config.json"
+            ),
         }
         write_json(summary_path, summary)
         return summary

@@ -10,6 +10,8 @@ Training is rectified flow as in the official code: sigma uniform over the 1000 
 timestep 1000 sigma. Sampling (visualisation only; action inference never runs this head) uses Sana's
 DPM-Solver++ flow scheduler with flow_shift 3.
 
+The DC-AE is the paper's pretrained f32c32 or, in the tiny preset, the small one shipped with the package
+(pretrained on rendered Fetch frames by ``mantis-pretrain-vae``), so that predicted latents decode to pictures.
 What is frozen: only the DC-AE (``vae``): ``requires_grad_(False)``, always in eval mode (``train()`` keeps it
 there), used under ``torch.no_grad()`` and kept in the dtype it was loaded in. The connector and the Sana
 transformer are trainable and run in their parameter dtype (float32 as built); mixed precision, if wanted, comes
@@ -31,6 +33,7 @@ from torch import nn
 
 from lerobot_mantis.model.connector import Connector
 from lerobot_mantis.model.image_prep import resize_center_crop
+from lerobot_mantis.model.shipped import resolve_pretrained
 
 # Public config of Sana_600M_512px_diffusers/transformer (591.7 M parameters).
 SANA_600M_512PX_CONFIG: dict = {
@@ -75,14 +78,14 @@ def _build(model_cls, config: dict | None, pretrained: str | None, subfolder: st
     if config is not None:
         return model_cls.from_config(config)
     try:
-        return model_cls.from_pretrained(pretrained, subfolder=subfolder)
+        return model_cls.from_pretrained(resolve_pretrained(pretrained), subfolder=subfolder)
     except OSError as err:  # also the hub's LocalEntryNotFoundError, an OSError subclass
         offline = constants.is_offline_mode()
         raise OSError(
             f"Could not load {model_cls.__name__} from {pretrained!r} (subfolder {subfolder!r})"
             f"{' with HF_HUB_OFFLINE set' if offline else ''}: {err}\n"
-            "Only the tiny preset (sana_config / vae_config built in code, configs/policy/mantis_tiny.json) runs "
-            "offline. "
+            "Only the tiny preset (Sana built from sana_config, the DC-AE shipped in lerobot_mantis/pretrained/, "
+            "configs/policy/mantis_tiny.json) runs offline. "
             f"For the paper preset, download the weights first (e.g. `hf download {pretrained}`) "
             "or pass a local folder with the diffusers layout."
         ) from err

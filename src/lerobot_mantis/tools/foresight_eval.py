@@ -1,18 +1,15 @@
-"""Foresight quality of the DVF head: predicted vs real future frames, as a PNG grid and PSNR/SSIM numbers.
+"""Foresight quality of the DVF head: predicted vs real future frames against "nothing moves", as numbers and a grid.
 
     mantis-foresight --policy-path outputs/train/.../checkpoints/last/pretrained_model \\
-        --dataset-root outputs/demo/FetchReach-v4/dataset [--samples 8] [--steps 30] [--output outputs/foresight]
+        --dataset-root <held-out episodes> [--samples 256] [--steps 30] [--output outputs/foresight]
 
-For each sampled dataset frame o_t the DVF head is sampled (30 DPM-Solver steps) and its predicted o_{t+gap} is
-compared with the recorded one, for the trained policy and for an untrained one of the same architecture (fresh
-trainable weights, the same frozen DC-AE). Written: ``foresight_grid.png`` and ``metrics.json``.
-
-Predicted latents are turned into frames two ways. The DC-AE's own decoder is the paper's; with a random-init
-DC-AE (the tiny preset) it decodes noise, so a *probe decoder* is also fitted: a linear map from each latent cell's
-3x3 neighbourhood to its pixel patch, by ridge regression on DC-AE latents of real frames from the episodes not
-evaluated. Metrics, all at the DVF resolution: PSNR/SSIM of the predicted vs the real frame through either
-decoder, each decoder's ceiling (its decoding of the real frame's own latent), the latent MSE, and the
-no-motion baseline (o_t as the prediction).
+For each sampled dataset frame o_t (spread over the episodes) the DVF head is sampled (30 DPM-Solver steps) and
+its predicted o_{t+gap}, decoded by the DC-AE's own decoder (the paper's path), is compared with the recorded one.
+Next to it, at the DVF resolution: the persistence baseline (o_t itself as the prediction: "nothing moves") and the
+DC-AE's ceiling (its reconstruction of the real future frame). Every figure is given over all frames and over the
+frames where the scene moves (`MOVING_PIXEL_FRACTION` of the pixels change by more than `MOVING_PIXEL_CHANGE`),
+where persistence is wrong. The batch goes through the checkpoint's own preprocessor, so policies that read the
+robot state work too. Written: ``foresight_grid.png`` (moving frames first) and ``metrics.json``.
 """
 
 from __future__ import annotations
@@ -24,7 +21,10 @@ from pathlib import Path
 
 import torch
 import torch.nn.functional as F
+from lerobot.configs.policies import PreTrainedConfig
 from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
+from lerobot.policies.factory import make_pre_post_processors
+from lerobot.utils.constants import OBS_STATE
 from PIL import Image, ImageDraw
 from torch import Tensor
 
@@ -33,6 +33,9 @@ from lerobot_mantis.modeling_mantis import MantisPolicy
 
 # Any id works for a complete local dataset folder: nothing is fetched.
 LOCAL_REPO_ID = "local/foresight"
+MOVING_PIXEL_CHANGE = 0.1  # in [0, 1], any channel
+MOVING_PIXEL_FRACTION = 0.005
+EVAL_BATCH = 32
 
 
 def psnr(pred: Tensor, target: Tensor, data_range: float = 1.0) -> Tensor:
@@ -65,128 +68,91 @@ def ssim(
     return index.flatten(1).mean(1)
 
 
-def foresight_batch(
-    dataset_root: str | Path, policy: MantisPolicy, samples: int, seed: int = 0
-) -> tuple[dict, list[int]]:
-    """`samples` observations, one per episode spread over a LeRobotDataset, with the primary frame `gap` steps
-    later (camera tensors (B, 2, C, H, W): current, future, as in training); and those episodes."""
+def load_policy(policy_path: str | Path) -> tuple[MantisPolicy, object]:
+    """A checkpoint's policy (eval mode) and its saved preprocessor."""
+    config = PreTrainedConfig.from_pretrained(policy_path)
+    policy = MantisPolicy.from_pretrained(policy_path, config=config).eval()
+    preprocessor, _ = make_pre_post_processors(config, pretrained_path=str(policy_path))
+    return policy, preprocessor
+
+
+def open_dataset(dataset_root: str | Path, policy: MantisPolicy) -> LeRobotDataset:
+    """A LeRobotDataset whose camera frames come as (2, C, H, W): the observation and the frame `gap` steps later."""
     config = policy.config
     fps = LeRobotDatasetMetadata(LOCAL_REPO_ID, root=dataset_root).fps
-    delta = {key: [0.0, config.gap / fps] for key in filter(None, config.camera_keys)}
-    dataset = LeRobotDataset(LOCAL_REPO_ID, root=dataset_root, delta_timestamps=delta)
+    delta = {key: [0.0, config.gap / fps] for key in config.camera_keys if key}
+    return LeRobotDataset(LOCAL_REPO_ID, root=dataset_root, delta_timestamps=delta)
+
+
+def spread_indices(
+    dataset: LeRobotDataset, gap: int, samples: int, seed: int = 0
+) -> tuple[list[int], list[int]]:
+    """`samples` frame indices spread evenly over the episodes (a random step each, at least `gap` before the
+    episode's end), and the episode of each."""
     generator = torch.Generator().manual_seed(seed)
-    episodes = torch.linspace(0, dataset.num_episodes - 1, samples).round().long().tolist()
-    items = []
+    episodes = [i * dataset.num_episodes // samples for i in range(samples)]
+    indices = []
     for episode in episodes:
         row = dataset.meta.episodes[episode]
-        start, stop = row["dataset_from_index"], row["dataset_to_index"] - config.gap
+        start, stop = row["dataset_from_index"], row["dataset_to_index"] - gap
         if stop <= start:
-            raise ValueError(f"Episode {episode} is shorter than the foresight gap ({config.gap} frames).")
-        items.append(dataset[int(torch.randint(start, stop, (1,), generator=generator))])
-    batch = {key: torch.stack([item[key] for item in items]) for key in delta}
+            raise ValueError(f"Episode {episode} is shorter than the foresight gap ({gap} frames).")
+        indices.append(int(torch.randint(start, stop, (1,), generator=generator)))
+    return indices, episodes
+
+
+def foresight_batch(dataset: LeRobotDataset, indices: list[int], policy: MantisPolicy, preprocessor) -> dict:
+    """The observations at `indices` of an `open_dataset` (camera tensors (B, 2, C, H, W): current, future, as in
+    training; the state when the policy reads it), through the checkpoint's `preprocessor`."""
+    items = [dataset[i] for i in indices]
+    config = policy.config
+    keys = [key for key in config.camera_keys if key] + ([OBS_STATE] if config.use_state else [])
+    batch = {key: torch.stack([item[key] for item in items]) for key in keys}
     batch["task"] = [item["task"] for item in items]
-    return batch, episodes
+    return preprocessor(batch)
 
 
-class ProbeDecoder:
-    """Linear decoder from DC-AE latents to frames: each latent cell's 3x3 neighbourhood (plus a bias) maps to its
-    f x f RGB patch (f = the DC-AE's downsampling), fitted in closed form by ridge regression."""
-
-    def __init__(self, weight: Tensor, factor: int):
-        self.weight = weight  # (C * 9 + 1, 3 * f * f)
-        self.factor = factor
-
-    @staticmethod
-    def _features(latents: Tensor) -> Tensor:
-        cells = F.unfold(latents.float(), 3, padding=1).transpose(1, 2)  # (B, h*w, C*9)
-        return torch.cat([cells, torch.ones_like(cells[..., :1])], dim=-1).flatten(0, 1)
-
-    @classmethod
-    def fit_latents(cls, latents: Tensor, images: Tensor, ridge: float = 1e-3) -> ProbeDecoder:
-        """Fit on latents (N, C, h, w) and their frames (N, 3, h*f, w*f)."""
-        factor = images.shape[-1] // latents.shape[-1]
-        x = cls._features(latents)
-        y = F.unfold(images.float(), factor, stride=factor).transpose(1, 2).flatten(0, 1)
-        gram = x.T @ x
-        gram += ridge * gram.diagonal().mean() * torch.eye(gram.shape[0], device=gram.device)
-        return cls(torch.linalg.solve(gram, x.T @ y), factor)
-
-    @classmethod
-    @torch.no_grad()
-    def fit(cls, dvf, frames: Tensor, ridge: float = 1e-3) -> ProbeDecoder:
-        """Fit on real frames (N, 3, H, W) in [0, 1], encoded by `dvf`'s DC-AE."""
-        latents = torch.cat([dvf.encode_target(chunk) for chunk in frames.split(64)])
-        return cls.fit_latents(latents, resize_center_crop(frames.to(latents.device), dvf.image_size), ridge)
-
-    def __call__(self, latents: Tensor) -> Tensor:
-        b, _, h, w = latents.shape
-        patches = (self._features(latents) @ self.weight).view(b, h * w, -1).transpose(1, 2)
-        size = (h * self.factor, w * self.factor)
-        return F.fold(patches, size, self.factor, stride=self.factor).clamp(0.0, 1.0)
-
-
-def probe_frames(
-    dataset_root: str | Path, policy: MantisPolicy, exclude: set[int], count: int = 512
-) -> Tensor:
-    """Up to `count` primary frames, evenly spaced over the episodes not in `exclude` (all if none are left)."""
-    dataset = LeRobotDataset(LOCAL_REPO_ID, root=dataset_root)
-    episodes = [e for e in range(dataset.num_episodes) if e not in exclude] or list(
-        range(dataset.num_episodes)
-    )
-    indices = [
-        i
-        for e in episodes
-        for i in range(
-            dataset.meta.episodes[e]["dataset_from_index"], dataset.meta.episodes[e]["dataset_to_index"]
-        )
-    ]
-    step = max(1, len(indices) // count)
-    key = policy.config.camera_keys[0]
-    return torch.stack([dataset[i][key] for i in indices[::step][:count]])
+def moving(current: Tensor, future: Tensor) -> Tensor:
+    """(B,) bool: frames where the scene moves between `current` and `future` ((B, 3, S, S) in [0, 1])."""
+    changed = (future - current).abs().amax(dim=1) > MOVING_PIXEL_CHANGE
+    return changed.float().flatten(1).mean(1) >= MOVING_PIXEL_FRACTION
 
 
 @torch.no_grad()
-def evaluate_foresight(
-    policy: MantisPolicy, batch: dict, probe: ProbeDecoder, steps: int, seed: int = 0
-) -> dict:
-    """Frames and per-sample metrics of `policy`'s DVF predictions on a `foresight_batch`."""
+def evaluate_foresight(policy: MantisPolicy, batch: dict, steps: int, seed: int = 0) -> dict:
+    """Frames and per-sample metrics of `policy`'s DVF predictions on a `foresight_batch`, in chunks."""
     dvf = policy.dvf_head
     device = dvf.vae.device
-    batch = {key: value.to(device) if isinstance(value, Tensor) else value for key, value in batch.items()}
-    primary = batch[policy.config.camera_keys[0]]
-    current, future = (resize_center_crop(primary[:, i], dvf.image_size) for i in (0, 1))
-    target = dvf.encode_target(primary[:, 1])
-    latents = policy.predict_future_latents(batch, steps, torch.Generator().manual_seed(seed))
-    frames = {
-        "current": current,
-        "future": future,
-        "dcae_target": dvf.decode(target),
-        "dcae_predicted": dvf.decode(latents),
-        "probe_target": probe(target),
-        "probe_predicted": probe(latents),
-    }
+    generator = torch.Generator().manual_seed(seed)
+    size = len(batch["task"])
+    frames: dict[str, list[Tensor]] = {"current": [], "future": [], "reconstructed": [], "predicted": []}
+    latent_mse = []
+    for start in range(0, size, EVAL_BATCH):
+        part = {
+            key: value[start : start + EVAL_BATCH].to(device) if isinstance(value, Tensor) else value
+            for key, value in batch.items()
+        }
+        part["task"] = batch["task"][start : start + EVAL_BATCH]
+        primary = part[policy.config.camera_keys[0]]
+        target = dvf.encode_target(primary[:, 1])
+        latents = policy.predict_future_latents(part, steps, generator)
+        frames["current"].append(resize_center_crop(primary[:, 0], dvf.image_size))
+        frames["future"].append(resize_center_crop(primary[:, 1], dvf.image_size))
+        frames["reconstructed"].append(dvf.decode(target))
+        frames["predicted"].append(dvf.decode(latents))
+        latent_mse.append((latents - target).pow(2).flatten(1).mean(1))
+    frames = {name: torch.cat(parts) for name, parts in frames.items()}
+    current, future = frames["current"], frames["future"]
     metrics = {
-        "psnr": psnr(frames["dcae_predicted"], future),
-        "ssim": ssim(frames["dcae_predicted"], future),
-        "probe_psnr": psnr(frames["probe_predicted"], future),
-        "probe_ssim": ssim(frames["probe_predicted"], future),
-        "latent_mse": (latents - target).pow(2).flatten(1).mean(1),
-        "dcae_ceiling_psnr": psnr(frames["dcae_target"], future),
-        "dcae_ceiling_ssim": ssim(frames["dcae_target"], future),
-        "probe_ceiling_psnr": psnr(frames["probe_target"], future),
-        "probe_ceiling_ssim": ssim(frames["probe_target"], future),
+        "psnr": psnr(frames["predicted"], future),
+        "ssim": ssim(frames["predicted"], future),
         "persistence_psnr": psnr(current, future),
         "persistence_ssim": ssim(current, future),
+        "ceiling_psnr": psnr(frames["reconstructed"], future),
+        "ceiling_ssim": ssim(frames["reconstructed"], future),
+        "latent_mse": torch.cat(latent_mse),
     }
-    return {"frames": frames, "metrics": metrics}
-
-
-def untrained_like(policy: MantisPolicy, seed: int = 0) -> MantisPolicy:
-    """A fresh policy of the same config whose frozen DC-AE is `policy`'s, so decoded frames are comparable."""
-    torch.manual_seed(seed)
-    fresh = MantisPolicy(policy.config)
-    fresh.dvf_head.vae.load_state_dict(policy.dvf_head.vae.state_dict())
-    return fresh.to(policy.config.device).eval()
+    return {"frames": frames, "metrics": metrics, "moving": moving(current, future)}
 
 
 def write_grid(path: str | Path, columns: dict[str, Tensor], scale: int = 2) -> Path:
@@ -208,61 +174,55 @@ def write_grid(path: str | Path, columns: dict[str, Tensor], scale: int = 2) -> 
     return path
 
 
-def _summary(metrics: dict[str, Tensor]) -> dict[str, float]:
-    return {name: round(values.mean().item(), 4) for name, values in metrics.items()}
+def summarize(metrics: dict[str, Tensor], keep: Tensor) -> dict[str, float]:
+    """Means of the per-sample metrics over the samples in `keep`, the count, and the PSNR/SSIM gains over
+    persistence (NaN when `keep` selects none)."""
+    summary = {name: round(values[keep].mean().item(), 4) for name, values in metrics.items()}
+    summary["frames"] = int(keep.sum())
+    summary["psnr_gain_over_persistence_db"] = round(summary["psnr"] - summary["persistence_psnr"], 4)
+    summary["ssim_gain_over_persistence"] = round(summary["ssim"] - summary["persistence_ssim"], 4)
+    return summary
 
 
 def run_foresight(
     policy_path: str | Path,
     dataset_root: str | Path,
     output: str | Path,
-    samples: int = 8,
+    samples: int = 256,
     steps: int = 30,
     seed: int = 0,
+    grid_rows: int = 8,
 ) -> dict:
-    """Evaluate the trained policy at `policy_path` and an untrained twin; write the grid and metrics.json."""
+    """Evaluate the policy at `policy_path` on `dataset_root`; write the grid and metrics.json; return the report."""
     output = Path(output)
-    trained = MantisPolicy.from_pretrained(policy_path)
-    untrained = untrained_like(trained, seed)
-    batch, episodes = foresight_batch(dataset_root, trained, samples, seed)
-    probe = ProbeDecoder.fit(
-        trained.dvf_head, probe_frames(dataset_root, trained, set(episodes)).to(trained.dvf_head.vae.device)
-    )
-    results = {
-        name: evaluate_foresight(policy, batch, probe, steps, seed)
-        for name, policy in (("trained", trained), ("untrained", untrained))
-    }
-    frames, gap = results["trained"]["frames"], trained.config.gap
+    policy, preprocessor = load_policy(policy_path)
+    dataset = open_dataset(dataset_root, policy)
+    indices, episodes = spread_indices(dataset, policy.config.gap, samples, seed)
+    batch = foresight_batch(dataset, indices, policy, preprocessor)
+    result = evaluate_foresight(policy, batch, steps, seed)
+    frames, metrics, is_moving = result["frames"], result["metrics"], result["moving"]
+    shown = torch.cat([torch.nonzero(is_moving)[:, 0], torch.nonzero(~is_moving)[:, 0]])[:grid_rows]
+    gap = policy.config.gap
     grid = write_grid(
         output / "foresight_grid.png",
         {
-            "o_t": frames["current"],
-            f"real o_t+{gap}": frames["future"],
-            "probe(real)": frames["probe_target"],
-            "trained": frames["probe_predicted"],
-            "untrained": results["untrained"]["frames"]["probe_predicted"],
-            "DC-AE(real)": frames["dcae_target"],
-            "trained DC-AE": frames["dcae_predicted"],
+            "o_t = persistence": frames["current"][shown],
+            f"real o_t+{gap}": frames["future"][shown],
+            "DC-AE(real)": frames["reconstructed"][shown],
+            "predicted": frames["predicted"][shown],
         },
     )
     report = {
         "policy_path": str(policy_path),
         "dataset_root": str(dataset_root),
         "gap": gap,
-        "episodes": episodes,
         "sampling_steps": steps,
-        "tasks": batch["task"],
-        "trained": _summary(results["trained"]["metrics"]),
-        "untrained": _summary(results["untrained"]["metrics"]),
+        "episodes": sorted(set(episodes)),
+        "all": summarize(metrics, torch.ones_like(is_moving)),
+        "moving": summarize(metrics, is_moving),
         "grid": str(grid),
     }
-    t, u = report["trained"], report["untrained"]
-    report["summary"] = {
-        "foresight PSNR dB (DC-AE decode, trained / untrained)": f"{t['psnr']} / {u['psnr']}",
-        "foresight SSIM (DC-AE decode, trained / untrained)": f"{t['ssim']} / {u['ssim']}",
-        "foresight PSNR dB (probe decode, trained / untrained)": f"{t['probe_psnr']} / {u['probe_psnr']}",
-        "foresight SSIM (probe decode, trained / untrained)": f"{t['probe_ssim']} / {u['probe_ssim']}",
-    }
+    output.mkdir(parents=True, exist_ok=True)
     (output / "metrics.json").write_text(json.dumps(report, indent=2))
     return report
 
@@ -271,31 +231,29 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="mantis-foresight", description=__doc__.split("\n\n")[0])
     parser.add_argument("--policy-path", type=Path, required=True, help="a trained pretrained_model folder")
     parser.add_argument(
-        "--dataset-root", type=Path, required=True, help="LeRobotDataset folder to sample from"
+        "--dataset-root",
+        type=Path,
+        required=True,
+        help="LeRobotDataset folder to sample from (held-out episodes)",
     )
     parser.add_argument("--output", type=Path, default=Path("outputs/foresight"))
-    parser.add_argument("--samples", type=int, default=8, help="observations (spread over the episodes)")
+    parser.add_argument("--samples", type=int, default=256, help="observations (spread over the episodes)")
     parser.add_argument("--steps", type=int, default=30, help="DVF sampling steps (the paper: 30)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
     report = run_foresight(
         args.policy_path, args.dataset_root, args.output, args.samples, args.steps, args.seed
     )
-    print(f"{'':10s} {'DC-AE decode':>20s} {'probe decode':>20s} {'latent MSE':>11s}")
-    for name in ("trained", "untrained"):
+    print(
+        f"{'frames':8s} {'n':>4s} {'predicted':>17s} {'persistence':>17s} {'DC-AE ceiling':>17s} {'gain':>9s}"
+    )
+    for name in ("all", "moving"):
         m = report[name]
         print(
-            f"{name:10s} {m['psnr']:7.2f} dB {m['ssim']:.4f}    {m['probe_psnr']:7.2f} dB {m['probe_ssim']:.4f}"
-            f"    {m['latent_mse']:.4f}"
+            f"{name:8s} {m['frames']:4d} {m['psnr']:6.2f} dB {m['ssim']:.3f}  {m['persistence_psnr']:6.2f} dB "
+            f"{m['persistence_ssim']:.3f}  {m['ceiling_psnr']:6.2f} dB {m['ceiling_ssim']:.3f}  "
+            f"{m['psnr_gain_over_persistence_db']:+6.2f} dB"
         )
-    m = report["trained"]
-    print(
-        f"{'ceiling':10s} {m['dcae_ceiling_psnr']:7.2f} dB {m['dcae_ceiling_ssim']:.4f}    "
-        f"{m['probe_ceiling_psnr']:7.2f} dB {m['probe_ceiling_ssim']:.4f}   (decoding the real frame's latent)"
-    )
-    print(
-        f"no-motion baseline (o_t as prediction): {m['persistence_psnr']:.2f} dB, SSIM {m['persistence_ssim']:.4f}"
-    )
     print(f"Grid: {report['grid']}  metrics: {Path(args.output) / 'metrics.json'}")
     return 0
 

@@ -9,7 +9,9 @@ from pathlib import Path
 
 # lerobot-train's MetricsTracker line: "step:20 smpl:160 ep:3 epch:0.06 loss:1.140 grdn:1.874 ... loss_dvf:1.878".
 METRIC = re.compile(r"(\w[\w/]*):(\S+)")
-LOSS_LABELS = {"loss": "total", "loss_action": "action (ε-MSE)", "loss_dvf": "DVF (flow matching)"}
+LOSS_LABELS = {"loss": "total", "loss_dvf": "DVF (flow matching)"}
+# The action loss is an MSE on what the DiT predicts (`action_prediction_type`).
+ACTION_LOSS_LABELS = {"epsilon": "action (ε-MSE)", "sample": "action (clean-chunk MSE)"}
 
 
 def lerobot_env() -> dict[str, str]:
@@ -92,10 +94,13 @@ def parse_train_log(log_path: Path | list[Path]) -> list[dict[str, float]]:
 
 
 def plot_losses(
-    log_path: Path | list[Path], out_path: Path, title: str = "Mantis-tiny training losses"
+    log_path: Path | list[Path],
+    out_path: Path,
+    action_prediction_type: str,
+    title: str = "Mantis-tiny training losses",
 ) -> Path | None:
-    """Loss curves (every `loss*` metric) from lerobot-train's log lines (see `parse_train_log`); None when the
-    log has none."""
+    """Loss curves (every `loss*` metric) from lerobot-train's log lines (see `parse_train_log`), the action loss
+    named after what the DiT predicts; None when the log has none."""
     rows = parse_train_log(log_path)
     keys = sorted(
         {key for row in rows for key in row if key.startswith("loss")}, key=lambda k: (k != "loss", k)
@@ -110,7 +115,8 @@ def plot_losses(
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for key in keys:
         points = [(row["step"], row[key]) for row in rows if key in row]
-        ax.plot(*zip(*points, strict=True), label=LOSS_LABELS.get(key, key))
+        labels = LOSS_LABELS | {"loss_action": ACTION_LOSS_LABELS[action_prediction_type]}
+        ax.plot(*zip(*points, strict=True), label=labels.get(key, key))
     ax.set(xlabel="training step", ylabel="loss", yscale="log", title=title)
     ax.legend()
     fig.tight_layout()

@@ -1,0 +1,17 @@
+"""Pretrained parts that ship inside the package (trained here on the simulator's own frames, no download).
+
+A `*_name` field of the config (``vae_name``, ...) is a local folder, a hub id, or the name of a folder under
+``lerobot_mantis/pretrained/``: ``vae_name=fetch-dcae-f8c32`` loads the shipped DC-AE from any working directory.
+"""
+
+from pathlib import Path
+
+SHIPPED_DIR = Path(__file__).resolve().parents[1] / "pretrained"
+
+
+def resolve_pretrained(name: str) -> str:
+    """`name` itself when it is an existing folder or not a shipped name, else the shipped folder's path."""
+    if Path(name).exists():
+        return name
+    shipped = SHIPPED_DIR / name
+    return str(shipped) if shipped.is_dir() else name
