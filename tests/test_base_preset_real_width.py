@@ -7,7 +7,7 @@ the Mantis rows (the offline tokenizer at Qwen's ids), the 2048 x 8192 connector
 Depth is reduced: two ViT blocks (one windowed, one full attention), one block of every other stack, and one DC-AE
 block per stage from the second on (the real DC-AE takes 31 s per 512 px frame on this CPU). It runs in float32:
 without AVX512-BF16 a CPU emulates bfloat16 (matmuls 7x, convolutions 100-600x slower here), so the preset's bf16
-is run by `benchmarks/base_preset_real_width.py --dtype bfloat16` and `scripts/gpu_check.sh`.
+runs on a GPU, in `scripts/gpu_check.sh` (`benchmarks/base_preset_real_width.py --dtype bfloat16 --device cuda`).
 """
 
 import re
