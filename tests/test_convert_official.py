@@ -32,6 +32,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from transformers import AutoProcessor, PreTrainedModel, Qwen2_5_VLForConditionalGeneration
 
+from lerobot_mantis.model.shipped import local_vae_config
 from lerobot_mantis.modeling_mantis import MantisPolicy
 from lerobot_mantis.tools.convert_official import (
     convert_official,
@@ -417,6 +418,9 @@ def test_reload_needs_no_base_weights(converted, monkeypatch):
     assert MantisPolicy.from_pretrained(converted).dvf_head is not None
     # Names of pretrained parts next to their configs: the configs win.
     config = tiny_config(sana_name="Efficient-Large-Model/Sana_600M_512px_diffusers")
+    config.vae_config = local_vae_config(
+        config.vae_name
+    )  # the shipped DC-AE's config, as a checkpoint records it
     config.vae_name = config.sana_name
     config.vlm_name = "Qwen/Qwen2.5-VL-3B-Instruct"
     MantisPolicy(config)

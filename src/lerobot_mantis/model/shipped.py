@@ -6,6 +6,8 @@ A `*_name` field of the config (``vae_name``, ...) is a local folder, a hub id, 
 
 from pathlib import Path
 
+from diffusers import AutoencoderDC
+
 SHIPPED_DIR = Path(__file__).resolve().parents[1] / "pretrained"
 
 
@@ -15,3 +17,14 @@ def resolve_pretrained(name: str) -> str:
         return name
     shipped = SHIPPED_DIR / name
     return str(shipped) if shipped.is_dir() else name
+
+
+def local_vae_config(vae_name: str | None) -> dict | None:
+    """The DC-AE config a local or shipped `vae_name` folder holds (its ``vae/config.json``); None for a hub id, so
+    that config-only builds (the official converter) use the same DC-AE a training run would load."""
+    if vae_name is None:
+        return None
+    folder = Path(resolve_pretrained(vae_name))
+    if not (folder / "vae" / "config.json").is_file():
+        return None
+    return dict(AutoencoderDC.load_config(folder, subfolder="vae"))

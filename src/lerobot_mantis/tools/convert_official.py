@@ -45,6 +45,7 @@ from torch import Tensor
 from lerobot_mantis.configuration_mantis import MantisConfig
 from lerobot_mantis.model.backbone import MetaQueryTokens
 from lerobot_mantis.model.paper_parts import paper_part_configs
+from lerobot_mantis.model.shipped import local_vae_config
 from lerobot_mantis.processor_mantis import make_mantis_pre_post_processors
 from lerobot_mantis.tools.meta_policy import meta_policy
 
@@ -262,8 +263,12 @@ def plugin_checkpoint(
         input_features={key: PolicyFeature(FeatureType.VISUAL, shape) for key, shape in cameras.items()},
         output_features={ACTION: PolicyFeature(FeatureType.ACTION, (action_dim,))},
     )
+    if config.use_dvf and config.vae_config is None:
+        config.vae_config = local_vae_config(config.vae_name)
     if config.use_dvf and (config.sana_config is None or config.vae_config is None):
-        raise ValueError("The checkpoint has a DVF head: config needs sana_config and vae_config.")
+        raise ValueError(
+            "The checkpoint has a DVF head: config needs sana_config and vae_config (or a local vae_name)."
+        )
     _check_against_model(state, config)
     return state, config
 
@@ -299,6 +304,8 @@ def template_config(values: dict) -> MantisConfig:
     parts = paper_part_configs(config)
     if config.vlm_config is not None:  # the preset brings its own backbone and vocabulary
         del parts["vlm_config"], parts["base_vocab_size"]
+    if (vae_config := local_vae_config(config.vae_name)) is not None:  # e.g. the tiny preset's shipped DC-AE
+        parts["vae_config"] = vae_config
     parts = {key: value for key, value in parts.items() if getattr(config, key) is None}
     return draccus.decode(MantisConfig, {**values, **parts})
 
