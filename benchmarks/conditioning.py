@@ -1,13 +1,20 @@
-"""Does a Mantis checkpoint look at its inputs? Prints the image- and instruction-shuffle sensitivity of its
-predicted action chunks and the collapse figures (relative across-batch spread of visual tokens and [ACT] states).
+"""Does a Mantis checkpoint look at its inputs, and through which path? Prints, for one input of the action head
+at a time rolled across a batch, how much the predicted action chunks change and how far they then are from the
+dataset's chunks, and the collapse figures (relative across-batch spread of visual tokens and [ACT] states).
 
     .venv/bin/python benchmarks/conditioning.py --policy-path <ckpt>/pretrained_model --dataset-root <dataset>
 
 Frames are drawn at random from the dataset (default 64, seed 0) and normalised by the checkpoint's own
-preprocessor. A policy that uses its cameras changes its chunk far more when the images are rolled across the batch
-than when only the diffusion noise seed changes (`image_change_vs_noise` >> 1), and predicts worse with shuffled
-images (`mse_to_truth_image_shuffled` > `mse_to_truth`). The instruction probe only means something on a dataset
-with several instructions (`distinct_instructions`).
+preprocessor. Each probe rolls ONE input by one sample across the batch, the rest and the diffusion noise seed
+fixed (see `lerobot_mantis.inference.conditioning.conditioning_report`):
+- on the backbone's output, before the action head: `act_states` (the [ACT] states, the paper's only condition),
+  `visual_skip` (the primary image's tokens of `action_visual_skip`), `wrist_skip` (the wrist image's, with
+  `action_wrist_skip`), `instruction_skip` (the states of `action_instruction_tokens`);
+- on the policy's inputs: `images` (every camera), `primary_image`, `wrist_image`, `instruction`, `state`.
+A path the actions follow changes the chunk far more than a new noise seed does (`change_vs_noise` >> 1) and
+predicts worse rolled (its `mse_to_truth` > the unrolled `mse_to_truth`); a dead one is ~0 and unchanged. Probes
+of paths the checkpoint does not have are listed under `absent`. The instruction probes only mean something on a
+dataset with several instructions (`distinct_instructions`).
 """
 
 import argparse
@@ -20,7 +27,7 @@ from lerobot.datasets import LeRobotDataset, LeRobotDatasetMetadata
 from lerobot.policies.factory import get_policy_class, make_pre_post_processors
 from lerobot.utils.constants import ACTION
 
-from lerobot_mantis.inference.conditioning import conditioning_report
+from lerobot_mantis.inference.conditioning import PROBES, conditioning_report
 
 
 def checkpoint_arguments(description: str) -> argparse.ArgumentParser:
@@ -64,12 +71,15 @@ def main(argv: list[str] | None = None) -> dict:
     parser = checkpoint_arguments(__doc__)
     parser.add_argument("--frames", type=int, default=64)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--probes", nargs="+", choices=PROBES, default=list(PROBES), help="the probes to run (default: all)"
+    )
     args = parser.parse_args(argv)
 
     policy, preprocessor, _ = load_policy(args.policy_path)
     config = policy.config
     batch = load_batch(args.dataset_root, args.frames, args.seed, preprocessor, config)
-    report = conditioning_report(policy, batch, list(config.image_features), seed=args.seed)
+    report = conditioning_report(policy, batch, seed=args.seed, probes=tuple(args.probes))
     report = {"policy_path": str(args.policy_path), "dataset_root": str(args.dataset_root), **report}
     print(json.dumps(report, indent=2))
     return report

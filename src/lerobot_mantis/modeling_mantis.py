@@ -278,8 +278,9 @@ class MantisPolicy(PreTrainedPolicy):
                     "the policy's preprocessor (its normalizer step)."
                 )
 
-    def camera_inputs(self, batch: dict) -> tuple[Tensor, Tensor | None]:
-        """Current-frame primary and wrist images at the backbone's input resolutions."""
+    def camera_inputs(self, batch: dict, kept: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """Current-frame primary and wrist images at the backbone's input resolutions. `kept` (B, 2) bool blanks
+        the primary / wrist images it marks False (camera dropout); None keeps them all."""
         primary_key, wrist_key = self.config.camera_keys
         primary = batch[primary_key]
         wrist = batch[wrist_key] if wrist_key is not None else None
@@ -288,19 +289,39 @@ class MantisPolicy(PreTrainedPolicy):
             wrist = wrist[:, 0] if wrist is not None else None
         primary = resize_center_crop(primary, self.config.primary_image_size)
         wrist = resize_center_crop(wrist, self.config.wrist_image_size) if wrist is not None else None
-        if self.training and self.config.camera_dropout > 0:
-            primary = self._blank(primary)
-            wrist = self._blank(wrist) if wrist is not None else None
+        if kept is not None:
+            kept = kept.to(primary.device)[..., None, None, None]
+            primary = primary * kept[:, 0]
+            wrist = wrist * kept[:, 1] if wrist is not None else None
         return primary, wrist
 
-    def _blank(self, images: Tensor) -> Tensor:
-        keep = torch.rand(images.shape[0], 1, 1, 1, device=images.device) >= self.config.camera_dropout
-        return images * keep
+    def _camera_dropout(self, batch: dict) -> Tensor | None:
+        """(B, 2) bool: which samples keep their primary / wrist image in this training step (each camera the
+        policy reads is blanked with probability `camera_dropout`); None (all kept) outside training or without
+        camera dropout."""
+        if not self.training or self.config.camera_dropout == 0:
+            return None
+        primary_key, wrist_key = self.config.camera_keys
+        size, device = batch[primary_key].shape[0], batch[primary_key].device
+        kept = [
+            torch.rand(size, device=device) >= self.config.camera_dropout
+            for _ in filter(None, (primary_key, wrist_key))
+        ]
+        if wrist_key is None:
+            kept.append(torch.ones(size, dtype=torch.bool, device=device))
+        return torch.stack(kept, 1)
 
-    def encode(self, batch: dict, gap: int | list[int] | None = None, **backbone_kwargs) -> BackboneOutput:
+    def encode(
+        self,
+        batch: dict,
+        gap: int | list[int] | None = None,
+        cameras_kept: Tensor | None = None,
+        **backbone_kwargs,
+    ) -> BackboneOutput:
         """Run the backbone on a normalised batch's current frame and instruction: visual tokens, [GAP]/[LAT]/[ACT]
-        states and, when configured, the instruction states (what the conditioning benchmarks inspect)."""
-        primary, wrist = self.camera_inputs(batch)
+        states and, when configured, the instruction states (what the conditioning benchmarks inspect).
+        `cameras_kept` is the training step's camera dropout (see `camera_inputs`)."""
+        primary, wrist = self.camera_inputs(batch, cameras_kept)
         tasks = batch["task"]
         tasks = [tasks] * primary.shape[0] if isinstance(tasks, str) else list(tasks)
         inputs = self.backbone.pack(primary, wrist, tasks, gap=self.config.gap if gap is None else gap)
@@ -337,13 +358,10 @@ class MantisPolicy(PreTrainedPolicy):
         else:
             self._validate_batch({k: v for k, v in batch.items() if not k.startswith(ACTION)}, training=False)
         gaps, target_index = self._sample_gaps(batch) if self.stage.multi_gap else (None, None)
-        encoded = self.encode(batch, gap=gaps)
-        # The collapse watch: how much the [ACT] states and visual tokens still differ across the batch.
+        cameras_kept = self._camera_dropout(batch)
+        encoded = self.encode(batch, gap=gaps, cameras_kept=cameras_kept)
         terms = []
-        parts = {
-            "spread_act": relative_spread(encoded.action_states),
-            "spread_visual": relative_spread(encoded.visual_tokens),
-        }
+        parts = self._collapse_watch(batch, encoded, gaps, cameras_kept)
         if self.stage.action_loss:
             action_loss = self.action_head.loss(
                 encoded.action_states.float(),
@@ -371,6 +389,22 @@ class MantisPolicy(PreTrainedPolicy):
                 f"--policy.optimizer_grad_clip_norm (now {self.config.optimizer_grad_clip_norm:g})."
             )
         return sum(terms), parts
+
+    def _collapse_watch(
+        self, batch: dict, encoded: BackboneOutput, gaps: list[int] | None, cameras_kept: Tensor | None
+    ) -> dict[str, float]:
+        """`spread_act` and `spread_visual`: the relative spread across the batch of the [ACT] states and visual
+        tokens as inference sees them, i.e. of the samples whose cameras the step's camera dropout left intact
+        (a blanked image makes its sample an outlier and inflates the spread). With fewer than two intact samples
+        they come from a no-grad pass of the backbone without camera dropout."""
+        intact = None if cameras_kept is None else cameras_kept.all(1).to(encoded.action_states.device)
+        if intact is not None and int(intact.sum()) < 2:
+            with torch.no_grad():
+                encoded, intact = self.encode(batch, gap=gaps), None
+        act, visual = encoded.action_states, encoded.visual_tokens
+        if intact is not None:
+            act, visual = act[intact], visual[intact.to(visual.device)]
+        return {"spread_act": relative_spread(act), "spread_visual": relative_spread(visual)}
 
     def _language_dataset(self) -> ConversationDataset:
         """The conversations of `language_data_path`, read once on first use."""
@@ -442,13 +476,20 @@ class MantisPolicy(PreTrainedPolicy):
         self.eval()
         encoded = self.encode(batch, text_to_image_attention=attention)
         self.record_predicted_latents(encoded, envs)
-        chunk = self.action_head.sample(
+        return self.sample_chunk(batch, encoded, generator), encoded.text_to_image_attention
+
+    @torch.no_grad()
+    def sample_chunk(
+        self, batch: dict, encoded: BackboneOutput, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """The action head's (B, chunk_size, action_dim) chunk sampled from the backbone output `encoded` of `batch`
+        (which gives the state): the seam where the conditioning probes swap one field of `encoded`."""
+        return self.action_head.sample(
             encoded.action_states.float(),
             generator=generator,
             guidance_scale=self.config.action_guidance_scale,
             **self.action_head_inputs(batch, encoded),
         )
-        return chunk, encoded.text_to_image_attention
 
     def token_frames(self, batch: dict) -> tuple[Tensor, tuple[int, int]]:
         """The (inference) primary images resized exactly as the backbone's image processor does, and their token
