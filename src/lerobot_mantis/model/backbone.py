@@ -338,6 +338,13 @@ class MantisBackbone(nn.Module):
         header = self.processor.apply_chat_template(messages, tokenize=False, add_generation_prompt=True)
         return header + self.tokens.suffix(gap)
 
+    def instruction_lengths(self, instructions: list[str]) -> list[int]:
+        """How many tokens each instruction takes in its prompt, counted as the instruction path counts them (it
+        keeps the first `action_instruction_tokens`)."""
+        texts = [self.prompt(text, self.config.gap, with_wrist=True) for text in instructions]
+        input_ids = self.processor.tokenizer(texts, padding=True, return_tensors="pt").input_ids
+        return self._text_and_primary(input_ids)[0].sum(1).tolist()
+
     def pack(
         self, primary: Tensor, wrist: Tensor | None, instructions: list[str], gap: int | list[int]
     ) -> BatchFeature:
