@@ -8,6 +8,7 @@ import torch
 from lerobot.utils.constants import ACTION
 from policy_fixtures import FRONT, FRONT_SIZE, WRIST, WRIST_SIZE, tiny_config
 
+from lerobot_mantis.inference.conditioning import conditioning_report
 from lerobot_mantis.modeling_mantis import MantisPolicy
 
 STEPS, BATCH, SPEED = 250, 8, 0.8
@@ -57,11 +58,22 @@ def test_actions_follow_the_image_after_a_short_training():
         optimizer.step()
 
     held_out, side = scenes(64, torch.Generator().manual_seed(2), policy.config.chunk_size)
+    # Which path carries the decision: the chunk change from rolling only the [ACT] states (or only the visual skip
+    # tokens) across the held-out scenes, in noise-seed changes. Reported, not asserted, until the tiny preset
+    # starts from a pretrained backbone (issue 30).
+    observation = {FRONT: held_out[FRONT][:, 0], WRIST: held_out[WRIST][:, 0], "task": held_out["task"]}
+    paths = conditioning_report(
+        policy, {**observation, ACTION: held_out[ACTION]}, probes=("act_states", "visual_skip")
+    )
+    rolled = ", ".join(f"{name} {probe['change_vs_noise']:.3g}" for name, probe in paths["probes"].items())
+    print(f"chunk change from rolling one head input alone, x a noise-seed change: {rolled}")
     accuracy = (predicted_side(policy, held_out) == side).float().mean().item()
-    assert accuracy >= 0.9, f"the actions follow the image in only {accuracy:.0%} of unseen scenes"
+    assert accuracy >= 0.9, f"the actions follow the image in only {accuracy:.0%} of unseen scenes ({rolled})"
 
     # Swapping the images across the batch must swap the actions with them.
     swapped = {**held_out, FRONT: held_out[FRONT].roll(1, 0)}
     follows_swap = (predicted_side(policy, swapped) == side.roll(1, 0)).float().mean().item()
-    assert follows_swap >= 0.9, f"after swapping the images, {follows_swap:.0%} of the actions follow them"
+    assert follows_swap >= 0.9, (
+        f"after swapping the images, {follows_swap:.0%} of the actions follow them ({rolled})"
+    )
     assert parts["spread_visual"] > 0.05, parts  # and the visual tokens did not collapse in training
