@@ -1,90 +1,107 @@
-"""Do a checkpoint's visual tokens say where the block and the gripper are? A ridge probe on held-out episodes.
+"""Where does a checkpoint know the block and the gripper are? Ridge probes on thousands of distinct layouts.
 
-    .venv/bin/python benchmarks/localisation_probe.py --policy-path <ckpt>/pretrained_model --dataset-root <pick>
+    .venv/bin/python benchmarks/localisation_probe.py --policy-path <ckpt>/pretrained_model \\
+        --grounding-root data/grounding [--task FetchPickAndPlace-v4]
 
-Encodes frames of a single-block Fetch recording (FetchPickAndPlace-v4 / FetchPush-v4: the state starts with the
-gripper's and the block's positions) with the checkpoint's backbone, fits a ridge regression from the primary image's
-visual tokens to the gripper's and the block's xy on the first 80 % of the episodes and reports, on frames of the
-other episodes, R² and the mean error in cm (best of five ridge strengths). The same is printed for a freshly
-initialised policy of the same config (optionally changed by `--init-overrides`, e.g. a larger primary image), which
-tells whether training sharpened the features.
+The poses come from a `mantis-grounding-qa` set (``train``: reset seeds 0-899, two layouts each; ``heldout``: seeds
+900-949), whose items record every object's position in table cm. Each pose's front and wrist frames and the task's
+instruction go through the checkpoint's own preprocessor and backbone, and a ridge regression reads the block's and
+the gripper's xy from the primary image's visual tokens and from the [ACT] states (the action head's input). The
+ridge strength is chosen on the last fifth of the training poses, the error (mean Euclidean, cm) is reported on the
+held-out layouts, next to predicting the mean position. `--compare-init` adds the same probes on the checkpoint's
+architecture freshly initialised, which tells what training (or pretraining) put there.
 """
 
+import argparse
 import dataclasses
 import json
+from pathlib import Path
 
-import numpy as np
 import torch
-from conditioning import checkpoint_arguments, load_policy, stack_frames
-from lerobot.datasets import LeRobotDataset
-from lerobot.utils.constants import OBS_STATE
+from conditioning import load_policy
 from tqdm import tqdm
 
+from lerobot_mantis.envs.instructions import instruction_for
+from lerobot_mantis.language.conversations import ConversationDataset, load_image
 from lerobot_mantis.modeling_mantis import MantisPolicy
+from lerobot_mantis.tools.grounding_eval import probe_error, xy_error
 
-TARGETS = {"gripper_xy": [0, 1], "block_xy": [3, 4]}
-RIDGE_STRENGTHS = (1.0, 10.0, 100.0, 1000.0, 10000.0)
-
-
-def encode(
-    policy, preprocessor, dataset: LeRobotDataset, indices: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Flattened primary-image visual tokens (N, Np·D) and the raw states (N, S) of the given dataset frames."""
-    features, states = [], []
-    for start in tqdm(range(0, len(indices), 32), desc="encoding", leave=False):
-        batch = stack_frames([dataset[int(i)] for i in indices[start : start + 32]])
-        states.append(batch[OBS_STATE].numpy())
-        batch = preprocessor(batch)
-        with torch.no_grad():
-            features.append(policy.encode(batch).visual_tokens.flatten(1).numpy())
-    return np.concatenate(features), np.concatenate(states)
+TARGETS = ("block", "gripper")
 
 
-def probe(train: tuple[np.ndarray, np.ndarray], test: tuple[np.ndarray, np.ndarray]) -> dict:
-    """Held-out R² and mean error (cm) of a kernel-form ridge fit per target."""
-    (x, s), (x_test, s_test) = train, test
-    mean, std = x.mean(0), x.std(0) + 1e-6
-    x, x_test = (x - mean) / std, (x_test - mean) / std
-    gram, cross = x @ x.T, x_test @ x.T
+def grounding_poses(root: Path, task: str, limit: int) -> list[tuple[list[Path], dict]]:
+    """(front and wrist image paths, positions) of up to `limit` distinct poses of `task` in a grounding set."""
+    poses, seen = [], set()
+    for _, images, meta in ConversationDataset(root).items:
+        if meta["task"] != task or images[0] in seen or "block" not in meta["positions"]:
+            continue
+        seen.add(images[0])
+        poses.append((images, meta["positions"]))
+        if len(poses) == limit:
+            break
+    return poses
+
+
+@torch.no_grad()
+def features(policy, preprocessor, poses: list, task: str) -> dict[str, torch.Tensor]:
+    """Flattened visual tokens and [ACT] states of every pose, as the checkpoint computes them at inference."""
+    front_key, wrist_key = policy.config.camera_keys
+    instruction = instruction_for(task, 0, "id")
+    visual, act = [], []
+    for start in tqdm(range(0, len(poses), 32), desc="encoding", leave=False):
+        chunk = poses[start : start + 32]
+        batch = {
+            front_key: torch.stack([load_image(images[0]) for images, _ in chunk]),
+            "task": [instruction] * len(chunk),
+        }
+        if wrist_key is not None:
+            batch[wrist_key] = torch.stack([load_image(images[1]) for images, _ in chunk])
+        encoded = policy.encode(preprocessor(batch))
+        visual.append(encoded.visual_tokens.flatten(1).float())
+        act.append(encoded.action_states.flatten(1).float())
+    return {"visual_tokens": torch.cat(visual), "act_states": torch.cat(act)}
+
+
+def localisation(policy, preprocessor, splits: dict[str, list], task: str) -> dict:
+    """Held-out xy error (cm) of each target from each feature, and of the mean position."""
+    encoded = {split: features(policy, preprocessor, poses, task) for split, poses in splits.items()}
     report = {}
-    for name, dims in TARGETS.items():
-        y, y_test = s[:, dims], s_test[:, dims]
-        fits = []
-        for strength in RIDGE_STRENGTHS:
-            predicted = cross @ np.linalg.solve(gram + strength * np.eye(len(x)), y - y.mean(0)) + y.mean(0)
-            r2 = 1 - ((predicted - y_test) ** 2).sum() / ((y_test - y_test.mean(0)) ** 2).sum()
-            error_cm = 100 * np.linalg.norm(predicted - y_test, axis=1).mean()
-            fits.append((float(r2), float(error_cm)))
-        r2, error_cm = max(fits)
-        report[name] = {"r2": round(r2, 3), "mean_error_cm": round(error_cm, 2)}
+    for target in TARGETS:
+        truth = {split: torch.tensor([p[target][:2] for _, p in poses]) for split, poses in splits.items()}
+        mean = truth["train"].mean(0, keepdim=True).expand_as(truth["heldout"])
+        report[f"{target}_xy_mean_guess_cm"] = round(float(xy_error(mean, truth["heldout"])), 3)
+        for name in ("visual_tokens", "act_states"):
+            report[f"{target}_xy_from_{name}_cm"] = probe_error({s: encoded[s][name] for s in splits}, truth)
     return report
 
 
-def main() -> None:
-    parser = checkpoint_arguments(__doc__)
-    parser.add_argument("--train-frames", type=int, default=640)
-    parser.add_argument("--test-frames", type=int, default=320)
-    parser.add_argument(
-        "--init-overrides", type=json.loads, default={}, help="e.g. '{\"primary_image_size\": 224}'"
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    args = parser.parse_args()
+    parser.add_argument("--policy-path", type=Path, required=True, help="a pretrained_model folder")
+    parser.add_argument("--grounding-root", type=Path, required=True, help="a mantis-grounding-qa set")
+    parser.add_argument("--task", default="FetchPickAndPlace-v4", help="whose poses and instruction to use")
+    parser.add_argument("--train-poses", type=int, default=3000)
+    parser.add_argument("--heldout-poses", type=int, default=600)
+    parser.add_argument("--compare-init", action="store_true", help="also probe a freshly initialised policy")
+    args = parser.parse_args(argv)
 
     policy, preprocessor, _ = load_policy(args.policy_path)
-    dataset = LeRobotDataset(f"local/{args.dataset_root.name}", root=args.dataset_root)
-    episodes = np.asarray(dataset.hf_dataset["episode_index"])
-    held_out = episodes >= np.quantile(np.unique(episodes), 0.8)
-    rng = np.random.default_rng(0)
-    train = rng.choice(np.flatnonzero(~held_out), args.train_frames, replace=False)
-    test = rng.choice(np.flatnonzero(held_out), args.test_frames, replace=False)
-
-    torch.manual_seed(0)
-    fresh = MantisPolicy(dataclasses.replace(policy.config, **args.init_overrides)).eval()
-    for label, model in (("trained", policy), ("initialised", fresh)):
-        report = probe(
-            encode(model, preprocessor, dataset, train), encode(model, preprocessor, dataset, test)
-        )
-        overrides = f" {args.init_overrides}" if label == "initialised" and args.init_overrides else ""
-        print(f"{label}{overrides}: {json.dumps(report)}")
+    if policy.config.use_state:
+        raise SystemExit("This probe feeds frames only: pass a checkpoint trained without the robot state.")
+    splits = {
+        "train": grounding_poses(args.grounding_root / "train", args.task, args.train_poses),
+        "heldout": grounding_poses(args.grounding_root / "heldout", args.task, args.heldout_poses),
+    }
+    result = {"task": args.task, "poses": {s: len(p) for s, p in splits.items()}}
+    result["trained"] = localisation(policy, preprocessor, splits, args.task)
+    if args.compare_init:
+        torch.manual_seed(0)
+        fresh = MantisPolicy(dataclasses.replace(policy.config)).eval()
+        result["initialised"] = localisation(fresh, preprocessor, splits, args.task)
+    print(json.dumps(result, indent=1))
+    return result
 
 
 if __name__ == "__main__":

@@ -13,9 +13,9 @@ FRONT, WRIST = "observation.images.front", "observation.images.wrist"
 FRONT_SIZE, WRIST_SIZE, STATE_DIM, ACTION_DIM = 128, 64, 28, 4
 
 
-def tiny_config(**overrides) -> MantisConfig:
-    """The tiny preset from configs/policy/, with Fetch features and CPU device."""
-    config = MantisConfig.from_preset(PRESETS / "mantis_tiny.json", **{"device": "cpu", **overrides})
+def tiny_config(preset: str = "mantis_tiny.json", **overrides) -> MantisConfig:
+    """A tiny preset from configs/policy/ (default: from scratch), with Fetch features and CPU device."""
+    config = MantisConfig.from_preset(PRESETS / preset, **{"device": "cpu", **overrides})
     config.input_features = {
         FRONT: PolicyFeature(FeatureType.VISUAL, (3, FRONT_SIZE, FRONT_SIZE)),
         WRIST: PolicyFeature(FeatureType.VISUAL, (3, WRIST_SIZE, WRIST_SIZE)),

@@ -166,11 +166,11 @@ def test_language_loss_ignores_every_non_answer_token(backbone, conversation_dat
 
 def test_truncation_keeps_images_whole(backbone, conversation_data):
     conversation = ConversationDataset(conversation_data)[0]
-    backbone.config.language_max_tokens = 5
+    backbone.chat.max_tokens = 5
     try:
         inputs = backbone.pack_conversations([conversation])
     finally:
-        backbone.config.language_max_tokens = 2048
+        backbone.chat.max_tokens = backbone.config.language_max_tokens
     ids = inputs["input_ids"][0]
     vision_end = backbone.vlm.config.vision_end_token_id
     assert ids[-1] == vision_end and (ids == vision_end).sum() == 2  # cut right after the second image

@@ -34,6 +34,50 @@ def check_seeds(seeds: Sequence[int]) -> None:
         )
 
 
+def scene_states(
+    task: str,
+    seeds: Sequence[int],
+    states_per_scene: int,
+    rng: np.random.Generator,
+    front_size: int = 128,
+    wrist_size: int = 64,
+    progress: bool = True,
+    layouts_per_seed: int = 1,
+) -> Iterator[tuple[tuple[int, int], object]]:
+    """Yield ((seed, layout), env) at `states_per_scene` random steps of each layout's episode; the caller renders
+    the env (`env.render()`, `env.observation(env.last_raw_observation)`) or reads its simulator state there.
+
+    Layout 0 of a seed is the env's reset on that seed, layout j the j-th reset after it (the seed's own random
+    stream continued), so a seed gives `layouts_per_seed` distinct layouts without touching other seeds."""
+    check_seeds(seeds)
+    if not 0 < states_per_scene <= EPISODE_STEPS:
+        raise ValueError(f"states_per_scene must be in [1, {EPISODE_STEPS}], got {states_per_scene}.")
+    env = make_fetch_env(task, front_size=front_size, wrist_size=wrist_size, episode_length=EPISODE_STEPS)
+    expert = make_expert(task)
+    try:
+        layouts = [(int(seed), j) for seed in seeds for j in range(layouts_per_seed)]
+        for seed, layout in tqdm(layouts, desc=f"scenes {task}", disable=not progress):
+            # The wrapped env renders both cameras at every reset and step; the inner env only simulates.
+            raw, _ = env.env.reset(seed=seed if layout == 0 else None)
+            expert.reset()
+            keep = set(rng.choice(EPISODE_STEPS, size=states_per_scene, replace=False).tolist())
+            kept = 0
+            for step in range(EPISODE_STEPS):
+                if step in keep:
+                    env.last_raw_observation = raw
+                    yield (seed, layout), env
+                    kept += 1
+                if kept == states_per_scene:
+                    break
+                if rng.random() < EXPERT_PROBABILITY:
+                    action = expert(raw) + rng.normal(0.0, ACTION_NOISE, size=4)
+                else:
+                    action = rng.uniform(-1.0, 1.0, size=4)
+                raw, *_ = env.env.step(np.clip(action, -1.0, 1.0).astype(np.float32))
+    finally:
+        env.close()
+
+
 def scene_frames(
     task: str,
     seeds: Sequence[int],
@@ -43,28 +87,9 @@ def scene_frames(
     progress: bool = True,
 ) -> Iterator[np.ndarray]:
     """Yield, per seed, the (frames_per_scene, front_size, front_size, 3) uint8 front frames of one scene."""
-    check_seeds(seeds)
-    if not 0 < frames_per_scene <= EPISODE_STEPS:
-        raise ValueError(f"frames_per_scene must be in [1, {EPISODE_STEPS}], got {frames_per_scene}.")
-    env = make_fetch_env(task, front_size=front_size, episode_length=EPISODE_STEPS)
-    expert = make_expert(task)
-    try:
-        for seed in tqdm(seeds, desc=f"frames {task}", disable=not progress):
-            # The wrapped env renders both cameras at every reset and step; the inner env only simulates.
-            raw, _ = env.env.reset(seed=int(seed))
-            expert.reset()
-            keep = set(rng.choice(EPISODE_STEPS, size=frames_per_scene, replace=False).tolist())
-            frames = []
-            for step in range(EPISODE_STEPS):
-                if step in keep:
-                    frames.append(env.render())
-                if len(frames) == frames_per_scene:
-                    break
-                if rng.random() < EXPERT_PROBABILITY:
-                    action = expert(raw) + rng.normal(0.0, ACTION_NOISE, size=4)
-                else:
-                    action = rng.uniform(-1.0, 1.0, size=4)
-                raw, *_ = env.env.step(np.clip(action, -1.0, 1.0).astype(np.float32))
+    frames: list[np.ndarray] = []
+    for _, env in scene_states(task, seeds, frames_per_scene, rng, front_size, progress=progress):
+        frames.append(env.render())
+        if len(frames) == frames_per_scene:
             yield np.stack(frames)
-    finally:
-        env.close()
+            frames = []

@@ -98,7 +98,7 @@ def scene_questions(facts: SceneFacts) -> list[tuple[str, str]]:
     return questions
 
 
-class _SceneCamera:
+class SceneCamera:
     """The front camera's projection and segmentation, matching what the env renders."""
 
     def __init__(self, model, size: int):
@@ -130,7 +130,7 @@ class _SceneCamera:
         self.renderer.close()
 
 
-def _make_scene(env, camera: _SceneCamera, rng: np.random.Generator) -> tuple[dict, SceneFacts]:
+def _make_scene(env, camera: SceneCamera, rng: np.random.Generator) -> tuple[dict, SceneFacts]:
     """Reset to a random scene, randomise it, and return its last observation and ground truth."""
     model, data = env.unwrapped.model, env.unwrapped.data
     block, target = model.geom("object0").id, model.site("target0").id
@@ -162,7 +162,7 @@ def _make_scene(env, camera: _SceneCamera, rng: np.random.Generator) -> tuple[di
     return observation, facts
 
 
-def _single_block_scene(env, camera: _SceneCamera, rng: np.random.Generator) -> tuple[dict, list[tuple]]:
+def _single_block_scene(env, camera: SceneCamera, rng: np.random.Generator) -> tuple[dict, list[tuple]]:
     """One randomised single-block scene: its observation and (kind, question, answer, choices) items."""
     observation, facts = _make_scene(env, camera, rng)
     return observation, [
@@ -209,7 +209,7 @@ def generate_scene_qa(
     staging = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".partial", dir=root.parent))
     rng = np.random.default_rng(seed)
     env = make_fetch_env(task, front_size=front_size, wrist_size=wrist_size)
-    camera = None if task in MULTI_OBJECT_TASKS else _SceneCamera(env.unwrapped.model, front_size)
+    camera = None if task in MULTI_OBJECT_TASKS else SceneCamera(env.unwrapped.model, front_size)
     items = []
     try:
         image_dir = staging / "images" / NAME

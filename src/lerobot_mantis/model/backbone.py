@@ -28,8 +28,10 @@ from transformers import (
 from transformers.models.qwen2_5_vl.modeling_qwen2_5_vl import rotate_half
 from transformers.models.qwen2_vl.image_processing_qwen2_vl import smart_resize
 
-from lerobot_mantis.language.conversations import IGNORE_INDEX, Conversation, assistant_labels
+from lerobot_mantis.language.conversation_model import ConversationModel
+from lerobot_mantis.language.conversations import Conversation
 from lerobot_mantis.model.offline_processor import build_offline_processor
+from lerobot_mantis.model.shipped import resolve_pretrained
 
 if TYPE_CHECKING:
     from lerobot_mantis.configuration_mantis import MantisConfig
@@ -226,6 +228,7 @@ class MantisBackbone(nn.Module):
                 "(--policy.processor_name)."
             )
         self._add_meta_query_tokens(config)
+        self.chat = ConversationModel(self.vlm, self.processor, config.language_max_tokens)
         if config.gradient_checkpointing:
             self.vlm.gradient_checkpointing_enable(gradient_checkpointing_kwargs={"use_reentrant": False})
             # transformers also makes every input embedding's output require grad (for adapters and reentrant
@@ -249,7 +252,7 @@ class MantisBackbone(nn.Module):
             )
         try:
             return Qwen2_5_VLForConditionalGeneration.from_pretrained(
-                config.vlm_name, dtype=dtype, attn_implementation="sdpa"
+                resolve_pretrained(config.vlm_name), dtype=dtype, attn_implementation="sdpa"
             )
         except OSError as err:
             raise _offline_error("backbone", config.vlm_name, err) from err
@@ -266,7 +269,9 @@ class MantisBackbone(nn.Module):
             )
         try:
             processor = AutoProcessor.from_pretrained(
-                config.processor_name, min_pixels=config.min_pixels, max_pixels=config.max_pixels
+                resolve_pretrained(config.processor_name),
+                min_pixels=config.min_pixels,
+                max_pixels=config.max_pixels,
             )
         except OSError as err:
             raise _offline_error("processor", config.processor_name, err) from err
@@ -370,70 +375,16 @@ class MantisBackbone(nn.Module):
     def pack_conversations(
         self, conversations: list[Conversation], add_generation_prompt: bool = False
     ) -> BatchFeature:
-        """Tokenize conversations for the VLM's own causal-LM forward, with `labels` on the assistant answers only.
-
-        Each conversation goes through the chat template and the processor alone, is cut after
-        `language_max_tokens` tokens (never inside an image), and the batch is then left-padded.
-        """
-        tokenizer = self.processor.tokenizer
-        header = tokenizer("<|im_start|>assistant\n", add_special_tokens=False).input_ids
-        end_id = tokenizer.convert_tokens_to_ids("<|im_end|>")
-        newline = tokenizer("\n", add_special_tokens=False).input_ids
-        newline_id = newline[0] if len(newline) == 1 else None
-        rows, pixel_values, grids = [], [], []
-        for conversation in conversations:
-            text = self.processor.apply_chat_template(
-                conversation.messages, tokenize=False, add_generation_prompt=add_generation_prompt
-            )
-            out = self.processor(
-                text=[text],
-                images=conversation.images or None,
-                return_tensors="pt",
-                do_rescale=False,
-                return_mm_token_type_ids=True,
-            )
-            ids, types = out["input_ids"][0], out["mm_token_type_ids"][0]
-            # The last image token is followed by <|vision_end|>: keep both.
-            last_image = int(types.nonzero().max()) + 2 if types.any() else 0
-            keep = max(self.config.language_max_tokens, last_image)
-            ids, types = ids[:keep], types[:keep]
-            rows.append((ids, types, assistant_labels(ids, header, end_id, newline_id)))
-            if conversation.images:
-                pixel_values.append(out["pixel_values"])
-                grids.append(out["image_grid_thw"])
-        length = max(len(ids) for ids, _, _ in rows)
-
-        def left_pad(values: Tensor, fill: int) -> Tensor:
-            return torch.cat([values.new_full((length - len(values),), fill), values])
-
-        batch = {
-            "input_ids": torch.stack([left_pad(ids, tokenizer.pad_token_id) for ids, _, _ in rows]),
-            "attention_mask": torch.stack([left_pad(torch.ones_like(ids), 0) for ids, _, _ in rows]),
-            "mm_token_type_ids": torch.stack([left_pad(types, 0) for _, types, _ in rows]),
-            "labels": torch.stack([left_pad(labels, IGNORE_INDEX) for _, _, labels in rows]),
-        }
-        if pixel_values:
-            batch["pixel_values"] = torch.cat(pixel_values)
-            batch["image_grid_thw"] = torch.cat(grids)
-        return BatchFeature(batch).to(self.vlm.device)
+        """Tokenize conversations for the VLM's own causal-LM forward (`ConversationModel.pack`)."""
+        return self.chat.pack(conversations, add_generation_prompt)
 
     def language_loss(self, conversations: list[Conversation]) -> Tensor:
         """L_lang: the VLM's own causal-LM cross-entropy, averaged over the answer tokens of `conversations`."""
-        inputs = self.pack_conversations(conversations)
-        if not (inputs["labels"] != IGNORE_INDEX).any():
-            # Every answer was cut off by language_max_tokens: nothing to supervise (HF's mean would be NaN).
-            return torch.zeros((), device=self.vlm.device)
-        return self.vlm(**inputs, use_cache=False).loss
+        return self.chat.loss(conversations)
 
-    @torch.no_grad()
     def answer_log_likelihood(self, conversations: list[Conversation]) -> Tensor:
         """(B,) summed log-probability of each conversation's answer tokens, to score candidate answers."""
-        inputs = self.pack_conversations(conversations)
-        labels = inputs.pop("labels")[:, 1:]
-        logits = self.vlm(**inputs, use_cache=False).logits[:, :-1].float()
-        supervised = labels != IGNORE_INDEX
-        log_probs = logits.log_softmax(-1).gather(-1, labels.clamp(min=0).unsqueeze(-1)).squeeze(-1)
-        return (log_probs * supervised).sum(1)
+        return self.chat.answer_log_likelihood(conversations)
 
     def attention_modules(self) -> list[nn.Module]:
         """The decoder layers' attention modules that ATE averages (`ate_attention_layers`, None = all)."""

@@ -81,7 +81,7 @@ _CORPUS = (
 
 
 @cache
-def _tokenizer_json(vocab_size: int) -> str:
+def _tokenizer_json(vocab_size: int, extra_corpus: tuple[str, ...] = ()) -> str:
     tokenizer = Tokenizer(models.BPE())
     tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tokenizer.decoder = decoders.ByteLevel()
@@ -91,7 +91,7 @@ def _tokenizer_json(vocab_size: int) -> str:
         initial_alphabet=pre_tokenizers.ByteLevel.alphabet(),
         show_progress=False,
     )
-    tokenizer.train_from_iterator(_CORPUS * 8, trainer=trainer)
+    tokenizer.train_from_iterator((_CORPUS + extra_corpus) * 8, trainer=trainer)
     return tokenizer.to_str()
 
 
@@ -111,10 +111,15 @@ def _qwen_layout_tokenizer_json(vocab_size: int) -> str:
 
 
 def build_offline_processor(
-    vocab_size: int, min_pixels: int, max_pixels: int, image_token_id: int | None = None
+    vocab_size: int,
+    min_pixels: int,
+    max_pixels: int,
+    image_token_id: int | None = None,
+    extra_corpus: tuple[str, ...] = (),
 ) -> Qwen2_5_VLProcessor:
-    """Build a Qwen2.5-VL processor without any download; its tokenizer has at most `vocab_size` entries. The
-    special tokens take the ids of the tiny layout, or Qwen's when `image_token_id` (the VLM config's) is Qwen's."""
+    """Build a Qwen2.5-VL processor without any download; its tokenizer has at most `vocab_size` entries, its BPE
+    merges learnt from the in-code corpus plus `extra_corpus` (the tiny layout only). The special tokens take the
+    ids of the tiny layout, or Qwen's when `image_token_id` (the VLM config's) is Qwen's."""
     tiny_id = SPECIAL_TOKENS.index("<|image_pad|>")
     qwen_id = QWEN_FIRST_SPECIAL_ID + QWEN_SPECIAL_TOKENS.index("<|image_pad|>")
     if image_token_id not in (None, tiny_id, qwen_id):
@@ -123,9 +128,14 @@ def build_offline_processor(
             f"{tiny_id} (tiny layout) or {qwen_id} (Qwen2.5-VL's): set --policy.processor_name to the processor "
             "that VLM was trained with."
         )
-    layout = _qwen_layout_tokenizer_json if image_token_id == qwen_id else _tokenizer_json
+    if image_token_id == qwen_id:
+        if extra_corpus:
+            raise ValueError("extra_corpus is only supported in the tiny special-token layout.")
+        layout = _qwen_layout_tokenizer_json(vocab_size)
+    else:
+        layout = _tokenizer_json(vocab_size, tuple(extra_corpus))
     tokenizer = PreTrainedTokenizerFast(
-        tokenizer_object=Tokenizer.from_str(layout(vocab_size)),
+        tokenizer_object=Tokenizer.from_str(layout),
         eos_token="<|im_end|>",
         pad_token="<|endoftext|>",
         padding_side="left",

@@ -1,7 +1,8 @@
 """Pretrained parts that ship inside the package (trained here on the simulator's own frames, no download).
 
-A `*_name` field of the config (``vae_name``, ...) is a local folder, a hub id, or the name of a folder under
-``lerobot_mantis/pretrained/``: ``vae_name=fetch-dcae-f8c32`` loads the shipped DC-AE from any working directory.
+A `*_name` field of the config (``vlm_name``, ``processor_name``, ``vae_name``) is a local folder, a hub id, or the
+name of a folder under ``lerobot_mantis/pretrained/``: ``vae_name=fetch-dcae-f8c32`` loads the shipped DC-AE and
+``vlm_name=processor_name=fetch-qwen2_5_vl-tiny`` the shipped tiny backbone from any working directory.
 """
 
 from pathlib import Path

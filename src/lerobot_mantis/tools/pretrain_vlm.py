@@ -1,0 +1,304 @@
+"""mantis-pretrain-vlm: pretrain the tiny Qwen2.5-VL on grounded questions about the Fetch scenes, offline.
+
+    mantis-pretrain-vlm --data data/grounding --output src/lerobot_mantis/pretrained/fetch-qwen2_5_vl-tiny
+
+Mantis fine-tunes a *pretrained* VLM; the tiny preset cannot download one, so this builds it: the tiny preset's
+``Qwen2_5_VLForConditionalGeneration`` (ViT + merger + LLM, the architecture of ``--preset``'s ``vlm_config``) and
+its offline processor, trained with the next-token loss on the answers (`ConversationModel.loss`, the same loss
+and packing as Mantis's language supervision) of the set `mantis-grounding-qa` writes (generated into ``--data``
+first when that folder does not exist). The frames are resized exactly as the policy resizes its cameras
+(`resize_center_crop` to ``primary_image_size`` / ``wrist_image_size``), so the backbone sees the same pixels in
+pretraining and in policy training.
+
+Seeded and resumable: ``<output>/resume.pt`` holds the model, optimizer, schedule, data generator and losses every
+``--save-every`` steps, and a rerun with the same arguments continues from it (one thread: the same result bit
+for bit). Written to ``--output``: the ``save_pretrained`` folders of the model and the processor (config,
+safetensors, tokenizer and processor files, what ``--policy.vlm_name=<output> --policy.processor_name=<output>``
+loads, the same ``from_pretrained`` call as for Qwen/Qwen2.5-VL-3B-Instruct), ``pretraining.json`` (arguments,
+timings, held-out grounding accuracy, metric errors and linear-probe errors) and ``loss_curve.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from diffusers.optimization import get_cosine_schedule_with_warmup
+from tqdm import tqdm
+from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+
+from lerobot_mantis.datagen.grounding_qa import generate_grounding_qa, grounding_corpus
+from lerobot_mantis.language.conversation_model import ConversationModel
+from lerobot_mantis.language.conversations import Conversation, ConversationDataset
+from lerobot_mantis.model.image_prep import resize_center_crop
+from lerobot_mantis.model.offline_processor import build_offline_processor
+from lerobot_mantis.tools.grounding_eval import grounding_report, localisation_report
+
+DEFAULT_PRESET = Path("configs/policy/mantis_tiny.json")
+PROBE_POSES = {"train": 1500, "heldout": 400}  # poses with a block, for the localisation probes
+
+
+def at_camera_sizes(conversation: Conversation, primary_size: int, wrist_size: int) -> Conversation:
+    """`conversation` with its front (first) and wrist (second) frames resized as the policy resizes its cameras."""
+    sizes = (primary_size, wrist_size)
+    images = [
+        resize_center_crop(image, size) for image, size in zip(conversation.images, sizes, strict=False)
+    ]
+    return Conversation(conversation.messages, images, conversation.meta)
+
+
+class PretrainingData:
+    """The training and held-out conversations of a grounding set, with frames at the policy's camera sizes; a
+    training conversation keeps `turns` of its questions, drawn at random each time it is drawn."""
+
+    def __init__(self, root: Path, primary_size: int, wrist_size: int, turns: int):
+        self.train = ConversationDataset(root / "train")
+        self.heldout = ConversationDataset(root / "heldout")
+        self.sizes = (primary_size, wrist_size)
+        self.turns = turns
+
+    def some_turns(self, conversation: Conversation, generator: torch.Generator) -> Conversation:
+        """`conversation` cut to `turns` random question-answer pairs; the images stay at the start."""
+        messages = conversation.messages
+        pairs = len(messages) // 2
+        if pairs <= self.turns:
+            return conversation
+        # The first question's content is the images (with the newlines between them) and then its text.
+        image_prefix = messages[0]["content"][:-1]
+        chosen = sorted(torch.randperm(pairs, generator=generator)[: self.turns].tolist())
+        kept = []
+        for index in chosen:
+            question, answer = messages[2 * index], messages[2 * index + 1]
+            text = question["content"][-1]["text"].lstrip("\n")
+            kept += [{"role": "user", "content": [{"type": "text", "text": text}]}, answer]
+        kept[0] = {
+            "role": "user",
+            "content": [*image_prefix, {"type": "text", "text": "\n" + kept[0]["content"][0]["text"]}],
+        }
+        return Conversation(kept, conversation.images, conversation.meta)
+
+    def resized(self, conversation: Conversation) -> Conversation:
+        """`conversation` with its front (first) and wrist (second) frames at the policy's camera sizes."""
+        images = [
+            resize_center_crop(image, size)
+            for image, size in zip(conversation.images, self.sizes, strict=False)
+        ]
+        return Conversation(conversation.messages, images, conversation.meta)
+
+    def batch(self, size: int, generator: torch.Generator) -> list[Conversation]:
+        drawn = self.train.sample(size, generator=generator)
+        return [self.resized(self.some_turns(c, generator)) for c in drawn]
+
+    def heldout_items(self) -> list[Conversation]:
+        return [self.resized(self.heldout[i]) for i in range(len(self.heldout))]
+
+    def probe_poses(self) -> dict[str, list[Conversation]]:
+        """Distinct poses showing a single block: the first of the training set and of the held-out set."""
+        poses = {}
+        for split, dataset in (("train", self.train), ("heldout", self.heldout)):
+            seen, chosen = set(), []
+            for index in range(len(dataset)):
+                messages, images, meta = dataset.items[index]
+                if images[0] in seen or "block" not in meta.get("positions", {}):
+                    continue
+                seen.add(images[0])
+                chosen.append(self.resized(dataset[index]))
+                if len(chosen) == PROBE_POSES[split]:
+                    break
+            poses[split] = chosen
+        return poses
+
+
+def build_tiny_vlm(preset: Path, seed: int, vocab_size: int):
+    """The preset's random-init Qwen2.5-VL with a `vocab_size` vocabulary, its offline processor (BPE merges learnt
+    on the grounding questions too), and the preset's camera sizes."""
+    if not preset.is_file():
+        raise FileNotFoundError(
+            f"--preset {preset} not found: run from the repository root or pass --preset <path to mantis_tiny.json>."
+        )
+    config = json.loads(preset.read_text())
+    if config.get("vlm_config") is None:
+        raise ValueError(
+            f"--preset {preset} has no vlm_config: pass the from-scratch tiny preset, mantis_tiny.json."
+        )
+    processor = build_offline_processor(
+        vocab_size=vocab_size,
+        min_pixels=config["min_pixels"],
+        max_pixels=config["max_pixels"],
+        image_token_id=config["vlm_config"]["image_token_id"],
+        extra_corpus=grounding_corpus(),
+    )
+    if len(processor.tokenizer) > vocab_size:
+        raise ValueError(
+            f"--vocab-size {vocab_size} is below the tokenizer's {len(processor.tokenizer)} entries."
+        )
+    vlm_config = Qwen2_5_VLConfig.from_dict(config["vlm_config"])
+    vlm_config.text_config.vocab_size = vocab_size
+    torch.manual_seed(seed)
+    vlm = Qwen2_5_VLForConditionalGeneration._from_config(vlm_config, attn_implementation="sdpa")
+    return vlm, processor, (config["primary_image_size"], config["wrist_image_size"])
+
+
+def plot_losses(path: Path, losses: list[float]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    steps = np.arange(1, len(losses) + 1)
+    ax.plot(steps, losses, alpha=0.3, label="per step")
+    window = min(50, len(losses))
+    smooth = np.convolve(losses, np.ones(window) / window, mode="valid")
+    ax.plot(steps[window - 1 :], smooth, label=f"mean of {window}")
+    ax.set(
+        xlabel="step", ylabel="answer-token cross-entropy", yscale="log", title="Tiny Qwen2.5-VL pretraining"
+    )
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def pretrain_vlm(
+    data: Path,
+    output: Path,
+    steps: int = 2000,
+    batch_size: int = 16,
+    lr: float = 1e-3,
+    warmup_steps: int = 100,
+    turns: int = 4,
+    vocab_size: int = 768,
+    seed: int = 0,
+    preset: Path = DEFAULT_PRESET,
+    save_every: int = 250,
+    evaluate: bool = True,
+    progress: bool = True,
+) -> dict:
+    """Train (or resume), save the model and processor to `output`, evaluate on the held-out set; return the report."""
+    data, output = Path(data), Path(output)
+    if (output / "model.safetensors").exists():
+        raise FileExistsError(f"{output} already holds a model: pass a new --output or delete it first.")
+    started = time.monotonic()
+    if not data.exists():
+        generate_grounding_qa(data, progress=progress)
+    generated = time.monotonic()
+    vlm, processor, sizes = build_tiny_vlm(Path(preset), seed, vocab_size)
+    chat = ConversationModel(vlm, processor, max_tokens=2048)
+    dataset = PretrainingData(data, *sizes, turns)
+    optimizer = torch.optim.AdamW(vlm.parameters(), lr=lr, weight_decay=0.01)
+    schedule = get_cosine_schedule_with_warmup(optimizer, warmup_steps, steps)
+    generator = torch.Generator().manual_seed(seed)
+    arguments = {"data": str(data), "steps": steps, "batch_size": batch_size, "lr": lr, "seed": seed}
+    arguments |= {
+        "warmup_steps": warmup_steps,
+        "turns": turns,
+        "vocab_size": vocab_size,
+        "preset": str(preset),
+    }
+    losses: list[float] = []
+    resume = output / "resume.pt"
+    if resume.exists():
+        state = torch.load(resume, weights_only=False)
+        if state["arguments"] != arguments:
+            raise ValueError(
+                f"{resume} was written with {state['arguments']}, not {arguments}: rerun with those arguments "
+                "to resume, or delete it to start over."
+            )
+        vlm.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        schedule.load_state_dict(state["schedule"])
+        generator.set_state(state["generator"])
+        losses = state["losses"]
+    output.mkdir(parents=True, exist_ok=True)
+    vlm.train()
+    bar = tqdm(
+        range(len(losses), steps), desc="pretrain VLM", disable=not progress, initial=len(losses), total=steps
+    )
+    for step in bar:
+        loss = chat.loss(dataset.batch(batch_size, generator))
+        optimizer.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(vlm.parameters(), 1.0)
+        optimizer.step()
+        schedule.step()
+        losses.append(loss.item())
+        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+        if (step + 1) % save_every == 0 and step + 1 < steps:
+            state = {"arguments": arguments, "model": vlm.state_dict(), "optimizer": optimizer.state_dict()}
+            state |= {"schedule": schedule.state_dict(), "generator": generator.get_state(), "losses": losses}
+            torch.save(state, resume)
+    trained = time.monotonic()
+    vlm.eval()
+    vlm.save_pretrained(output)
+    processor.save_pretrained(output)
+    plot_losses(output / "loss_curve.png", losses)
+    report = {
+        **arguments,
+        "threads": torch.get_num_threads(),
+        "parameters": sum(p.numel() for p in vlm.parameters()),
+        "train_conversations": len(dataset.train),
+        "final_loss_mean_last_100": round(float(np.mean(losses[-100:])), 4),
+        "losses": [round(value, 4) for value in losses],
+        "data_seconds": round(generated - started, 1),
+        "train_seconds": round(trained - generated, 1),
+    }
+    if evaluate:
+        report["heldout"] = grounding_report(chat, dataset.heldout_items())
+        report["localisation"] = localisation_report(chat, dataset.probe_poses())
+        report["evaluation_seconds"] = round(time.monotonic() - trained, 1)
+    (output / "pretraining.json").write_text(json.dumps(report, indent=1) + "\n")
+    resume.unlink(missing_ok=True)
+    return report
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Console entry point of `mantis-pretrain-vlm`."""
+    parser = argparse.ArgumentParser(prog="mantis-pretrain-vlm", description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--data", type=Path, required=True, help="a mantis-grounding-qa set (generated if missing)"
+    )
+    parser.add_argument("--output", type=Path, required=True, help="folder for the pretrained model")
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--warmup-steps", type=int, default=100)
+    parser.add_argument("--turns", type=int, default=4, help="questions kept per training conversation")
+    parser.add_argument("--vocab-size", type=int, default=768, help="LLM vocabulary (the tokenizer must fit)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--preset", type=Path, default=DEFAULT_PRESET, help="tiny preset whose vlm_config to train"
+    )
+    parser.add_argument("--save-every", type=int, default=250, help="steps between resume points")
+    parser.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
+    args = parser.parse_args(argv)
+    try:
+        report = pretrain_vlm(
+            args.data,
+            args.output,
+            args.steps,
+            args.batch_size,
+            args.lr,
+            args.warmup_steps,
+            args.turns,
+            args.vocab_size,
+            args.seed,
+            args.preset,
+            args.save_every,
+            evaluate=not args.no_eval,
+        )
+    except (ValueError, FileExistsError, FileNotFoundError) as error:
+        print(f"mantis-pretrain-vlm: error: {error}", file=sys.stderr)
+        return 2
+    summary = {k: v for k, v in report.items() if k != "losses"}
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
