@@ -3,10 +3,10 @@
     mantis-pretrain-vae --output src/lerobot_mantis/pretrained/fetch-dcae-f8c32
 
 The paper's DVF head predicts latents of Sana's pretrained DC-AE (f32c32). The tiny preset cannot download it, so
-this trains diffusers' ``AutoencoderDC`` (the tiny preset's ``vae_config``) on front-camera frames of every Fetch
-task (`lerobot_mantis.datagen.scene_frames`: reset seeds ``0..scenes-1`` for training and the
-``heldout_scenes`` seeds just below 1000 for the held-out report), resized to ``dvf_image_size`` exactly as the
-DVF head resizes its targets.
+this trains diffusers' ``AutoencoderDC`` (the tiny preset's ``vae_config``) on front-camera frames of the five
+Fetch tasks it shipped with (`DCAE_TASKS`; `lerobot_mantis.datagen.scene_frames`: reset seeds ``0..scenes-1``
+for training and the ``heldout_scenes`` seeds just below 1000 for the held-out report), resized to
+``dvf_image_size`` exactly as the DVF head resizes its targets.
 
 Loss: L1 + MSE on pixels in [-1, 1]. DC-AE's own recipe adds LPIPS and a GAN loss, which need pretrained VGG
 weights and far more compute than 2 CPU cores have; the pixel losses give the PSNR the acceptance asks for.
@@ -54,6 +54,15 @@ TINY_VAE_CONFIG: dict = {
 }
 TINY_IMAGE_SIZE = 64
 HELDOUT_FRAMES_PER_SCENE = 4
+# The tasks the shipped DC-AE was pretrained on, pinned so that a task added to the envs later leaves its rebuild
+# the same.
+DCAE_TASKS = (
+    "FetchReach-v4",
+    "FetchPush-v4",
+    "FetchPickAndPlace-v4",
+    "FetchPushMulti-v0",
+    "FetchPickPlaceZones-v0",
+)
 
 
 def render_frames(
@@ -155,7 +164,7 @@ def pretrain_dcae(
     progress: bool = True,
 ) -> dict:
     """Render the frames, train the DC-AE, set its scaling factor, save it to `output/vae`; return the report."""
-    tasks = list(tasks or ALL_TASKS)
+    tasks = list(tasks or DCAE_TASKS)
     if scenes <= 0 or heldout_scenes <= 0 or scenes + heldout_scenes > EVALUATION_SEED_START:
         raise ValueError(
             f"scenes ({scenes}) and heldout_scenes ({heldout_scenes}) must be positive and add up to at most "
@@ -246,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--lr", type=float, default=2e-3)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--tasks", nargs="+", choices=ALL_TASKS, default=list(ALL_TASKS))
+    parser.add_argument("--tasks", nargs="+", choices=ALL_TASKS, default=list(DCAE_TASKS))
     parser.add_argument(
         "--frames-cache",
         type=Path,
