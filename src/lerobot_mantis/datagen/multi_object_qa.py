@@ -1,4 +1,5 @@
-"""Scene questions about the multi-object Fetch tasks (three coloured blocks, a push target or two zones).
+"""Scene questions about the multi-object Fetch tasks (three coloured blocks and a push target or two zones, or
+three coloured targets to reach).
 
 They teach, from the simulator's ground truth, the concepts that the tasks' unseen instruction sets lean on
 (`lerobot_mantis.envs.instructions`), worded differently from every instruction:
@@ -12,6 +13,7 @@ They teach, from the simulator's ground truth, the concepts that the tasks' unse
 * ``zone_side`` (zones only) - "Which square is on the robot's left hand side: the one on the left or the one on
   the right of the picture?" (the front camera faces the robot, so its left is the picture's right).
 
+On FetchReachMulti-v0 the same questions ask about the targets (nouns target / dot / sphere).
 No instruction sentence of any set appears in a question.
 """
 
@@ -20,6 +22,8 @@ import numpy as np
 from lerobot_mantis.envs.instructions import OBJECT_COLOURS
 
 BLOCK_NOUNS = ("block", "cube", "box")
+# What a task's coloured items are called and where they are, for the tasks whose items are not blocks on the table.
+ITEM_WORDS = {"FetchReachMulti-v0": (("target", "dot", "sphere"), "in the picture")}
 ZONE_NOUNS = ("zone", "square", "pad")
 SIDES = ("left", "right")
 RANK_WORDS = {1: "furthest to the left", 2: "in the middle", 3: "furthest to the right"}
@@ -31,12 +35,14 @@ COLOUR_KNOWLEDGE = {
 
 
 def multi_object_questions(
-    objects: list[dict], destinations: list[dict], rng: np.random.Generator
+    objects: list[dict], destinations: list[dict], rng: np.random.Generator, task: str | None = None
 ) -> list[tuple[str, str, str, tuple[str, ...]]]:
-    """(kind, question, answer, choices) of one scene, from its block and destination facts (`scene_facts`)."""
+    """(kind, question, answer, choices) of one scene of `task`, from its item and destination facts
+    (`scene_facts`)."""
+    nouns, place = ITEM_WORDS.get(task, (BLOCK_NOUNS, "on the table"))
 
     def noun() -> str:
-        return str(rng.choice(BLOCK_NOUNS))
+        return str(rng.choice(nouns))
 
     colour_at_rank = {item["image_rank"]: item["colour"] for item in objects}
     questions = [
@@ -66,7 +72,7 @@ def multi_object_questions(
         (
             "exclusion",
             f"Apart from the {OBJECT_COLOURS[named[0]]} and the {OBJECT_COLOURS[named[1]]} {block}, which colour "
-            f"of {block} is on the table?",
+            f"of {block} is {place}?",
             left_out,
             OBJECT_COLOURS,
         )

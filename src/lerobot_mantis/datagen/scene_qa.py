@@ -19,7 +19,8 @@ the question), one assistant answer, and ``"choices"`` (the candidate answers) a
 
 ``--task FetchPickPlaceZones-v0`` / ``FetchPushMulti-v0`` asks about the multi-object scenes instead, as they are at
 reset (every block and marker in view): the blocks' order in the image, which colour is where, knowledge of
-colours and which zone is on the robot's side (`lerobot_mantis.datagen.multi_object_qa`).
+colours and which zone is on the robot's side (`lerobot_mantis.datagen.multi_object_qa`); ``FetchReachMulti-v0``
+the same about its three targets.
 """
 
 import argparse
@@ -173,7 +174,7 @@ def _single_block_scene(env, camera: SceneCamera, rng: np.random.Generator) -> t
 def _multi_object_scene(env, rng: np.random.Generator) -> tuple[dict, list[tuple]]:
     """One multi-object scene as reset draws it: its observation and (kind, question, answer, choices) items."""
     observation, _ = env.reset(seed=int(rng.integers(2**31)))
-    return observation, multi_object_questions(*env.unwrapped.scene_facts(), rng)
+    return observation, multi_object_questions(*env.unwrapped.scene_facts(), rng, env.task)
 
 
 def _item(kind: str, question: str, answer: str, choices, images: list[str], scene: int) -> dict:
@@ -200,7 +201,7 @@ def generate_scene_qa(
     (how many of each ``kind=answer``)."""
     root = Path(root)
     if task not in TASKS:
-        raise ValueError(f"Scene QA needs a Fetch task with blocks: one of {TASKS}, got {task!r}.")
+        raise ValueError(f"Scene QA needs a Fetch task with blocks or targets: one of {TASKS}, got {task!r}.")
     if scenes <= 0:
         raise ValueError(f"scenes must be a positive number, got {scenes}.")
     if root.exists():
