@@ -38,7 +38,8 @@ def main() -> None:
             frame.resize((4 * args.size, 4 * args.size), Image.NEAREST).save(args.output / f"{task}_x4.png")
             truth = (scene.instruction.object, scene.instruction.destination)
             print(f"{task} (seed {args.seed}): {path}")
-            print(f"  ground truth: {truth[0]} -> {truth[1]}")
+            # A reach has no destination.
+            print(f"  ground truth: {' -> '.join(name for name in truth if name)}")
             rng = np.random.default_rng(args.seed)
             for name in MULTI_OBJECT_INSTRUCTION_SETS:
                 options = [i.text for i in scene.instructions(name) if (i.object, i.destination) == truth]

@@ -13,7 +13,7 @@ from lerobot_eval_rollout import ExpertOnGroundTruth, eval_rollout
 
 from lerobot_mantis.datagen.record import main as record_main
 from lerobot_mantis.datagen.record import record_dataset
-from lerobot_mantis.envs import MULTI_OBJECT_TASKS, STATE_DIMS, FetchEnv, make_fetch_env
+from lerobot_mantis.envs import STATE_DIMS, FetchEnv, make_fetch_env
 from lerobot_mantis.envs.experts import expert_success_rate, make_expert
 from lerobot_mantis.envs.fetch_multi import block_positions, destination_positions
 from lerobot_mantis.envs.instructions import (
@@ -22,7 +22,8 @@ from lerobot_mantis.envs.instructions import (
     multi_object_instruction_table,
 )
 
-PUSH, ZONES = MULTI_OBJECT_TASKS
+# The block tasks; FetchReachMulti-v0 has its own tests (test_reach_multi.py).
+BLOCK_TASKS = PUSH, ZONES = "FetchPushMulti-v0", "FetchPickPlaceZones-v0"
 README = Path(__file__).parents[1] / "src" / "lerobot_mantis" / "envs" / "README_multi_object.md"
 SEEDS = range(1000, 1020)
 # Pixel masks of the block colours in the rendered front view (the robot's blue is much greener than the block's).
@@ -33,7 +34,7 @@ COLOUR_MASKS = {
 }
 
 
-@pytest.fixture(scope="module", params=MULTI_OBJECT_TASKS)
+@pytest.fixture(scope="module", params=BLOCK_TASKS)
 def state_env(request):
     """A state-only (unrendered) multi-object env, as gym.make gives it."""
     env = gym.make(request.param, disable_env_checker=True)
@@ -171,7 +172,7 @@ def test_robot_left_is_the_image_right_zone():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", MULTI_OBJECT_TASKS)
+@pytest.mark.parametrize("task", BLOCK_TASKS)
 def test_colours_and_left_to_right_order_match_the_rendered_front_view(task):
     env = make_fetch_env(task)
     unwrapped = env.env.unwrapped
@@ -256,7 +257,7 @@ def test_expert_sent_to_the_wrong_block_is_caught(state_env):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("task", MULTI_OBJECT_TASKS)
+@pytest.mark.parametrize("task", BLOCK_TASKS)
 def test_expert_success_rate(task):
     assert expert_success_rate(task, SEEDS) >= 0.9
 

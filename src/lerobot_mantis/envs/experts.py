@@ -54,6 +54,15 @@ class ReachExpert:
         return _action(raw_observation["desired_goal"] - grip)
 
 
+class InstructedReachExpert(ReachExpert):
+    """ReachExpert for FetchReachMulti: moves in a straight line to the instructed target (the env's ground truth),
+    which the layout keeps clear of the other targets (a per-axis clipped step would bend the path)."""
+
+    def __call__(self, raw_observation: dict) -> np.ndarray:
+        error = raw_observation["desired_goal"] - raw_observation["observation"][0:3]
+        return _action(error / max(1.0, GAIN * np.abs(error).max()))  # the largest step component at most 1
+
+
 class PushExpert:
     """Rises, moves behind the block (opposite the goal), descends and pushes the block onto the goal.
 
@@ -172,6 +181,7 @@ EXPERTS = {
     "FetchPickAndPlace-v4": PickAndPlaceExpert,
     "FetchPushMulti-v0": InstructedPushExpert,
     "FetchPickPlaceZones-v0": InstructedPickAndPlaceExpert,
+    "FetchReachMulti-v0": InstructedReachExpert,
 }
 
 

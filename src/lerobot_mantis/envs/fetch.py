@@ -30,18 +30,20 @@ HIDDEN_GEOM_GROUP = 3  # MuJoCo renders geom groups 0-2 by default
 MULTI_OBJECT_ENTRY_POINTS = {
     "FetchPushMulti-v0": "lerobot_mantis.envs.fetch_multi:FetchPushMultiEnv",
     "FetchPickPlaceZones-v0": "lerobot_mantis.envs.fetch_multi:FetchPickPlaceZonesEnv",
+    "FetchReachMulti-v0": "lerobot_mantis.envs.fetch_multi:FetchReachMultiEnv",
 }
 for _task, _entry_point in MULTI_OBJECT_ENTRY_POINTS.items():
     gym.register(_task, entry_point=_entry_point, max_episode_steps=50)
 MULTI_OBJECT_TASKS = tuple(MULTI_OBJECT_ENTRY_POINTS)
 # Length of `agent_pos` per task: the Fetch "observation" vector plus the 3-D desired goal; for the multi-object
-# tasks gripper (10) + 3 blocks (15 each) + destinations (3 each).
+# tasks gripper (10) + 3 blocks (15 each) + destinations (3 each), or gripper (10) + 3 targets (3 each).
 STATE_DIMS = {
     "FetchReach-v4": 10 + 3,
     "FetchPush-v4": 25 + 3,
     "FetchPickAndPlace-v4": 25 + 3,
     "FetchPushMulti-v0": 10 + 3 * 15 + 3,
     "FetchPickPlaceZones-v0": 10 + 3 * 15 + 2 * 3,
+    "FetchReachMulti-v0": 10 + 3 * 3,
 }
 SUPPORTED_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchPickAndPlace-v4")  # the single-object tasks
 # `--env.type=fetch` envs as LeRobot's `EnvConfig.create_envs` makes them: gym.make("lerobot_mantis/<task>") is

@@ -74,15 +74,15 @@ def instruction_for(task: str, seed: int, instruction_set: str = "id") -> str:
 
 
 # --- Multi-object tasks -------------------------------------------------------------------------------------------
-# The instruction there decides which object goes where. An instruction is a sentence template whose {object} and
-# {destination} slots are filled with referring expressions; each expression carries its meaning (a `Referent`),
-# which the env tests against the facts of its scene (`lerobot_mantis.envs.fetch_multi`). The ``id`` set is the
-# only one recorded; ``paraphrase`` (unseen wordings, same simple references) and ``reasoning`` (ID sentences with
+# The instruction there decides which object goes where (in FetchReachMulti-v0: which target to reach; its templates
+# have no {destination}). An instruction is a sentence template whose {object} and {destination} slots are filled
+# with referring expressions; each expression carries its meaning (a `Referent`), which the env tests against the
+# facts of its scene (`lerobot_mantis.envs.fetch_multi`). The ``id`` set is the only one recorded; ``paraphrase`` (unseen wordings, same simple references) and ``reasoning`` (ID sentences with
 # references that need world knowledge, spatial inference from the front camera or exclusion) are evaluation-only.
 
 MULTI_OBJECT_INSTRUCTION_SETS = ("id", "paraphrase", "reasoning")
 ALL_INSTRUCTION_SETS = tuple(dict.fromkeys(INSTRUCTION_SETS + MULTI_OBJECT_INSTRUCTION_SETS))
-OBJECT_COLOURS = ("red", "blue", "yellow")  # the blocks' colours, object0, object1, object2
+OBJECT_COLOURS = ("red", "blue", "yellow")  # the blocks' colours (object0, object1, object2), or the targets'
 
 
 @dataclass(frozen=True)
@@ -122,15 +122,15 @@ class MultiObjectInstructions:
 
     templates: tuple[str, ...]
     objects: tuple[Phrase, ...]
-    destinations: tuple[Phrase, ...]
+    destinations: tuple[Phrase, ...] = ()  # none: the templates name an object only (FetchReachMulti-v0)
 
-    def texts(self) -> list[tuple[str, Referent, Referent]]:
-        """Every instruction of the set as (text, object referent, destination referent)."""
+    def texts(self) -> list[tuple[str, Referent, Referent | None]]:
+        """Every instruction of the set as (text, object referent, destination referent or None)."""
         return [
             (template.format(object=object_text, destination=destination_text), object_ref, destination_ref)
             for template in self.templates
             for object_text, object_ref in self.objects
-            for destination_text, destination_ref in self.destinations
+            for destination_text, destination_ref in self.destinations or ((None, None),)
         ]
 
 
@@ -141,21 +141,26 @@ def _colour_phrases(*nouns: str) -> tuple[Phrase, ...]:
     )
 
 
-# Knowledge (what colour things are), spatial inference in the front image, and exclusion.
-REASONING_OBJECTS: tuple[Phrase, ...] = (
-    ("the block the colour of the sky", Referent("colour", "blue")),
-    ("the block the colour of the sea", Referent("colour", "blue")),
-    ("the block the colour of a ripe tomato", Referent("colour", "red")),
-    ("the block the colour of a fire engine", Referent("colour", "red")),
-    ("the block the colour of a banana", Referent("colour", "yellow")),
-    ("the block the colour of a lemon", Referent("colour", "yellow")),
-    ("the leftmost block", Referent("image_rank", 1)),
-    ("the second block from the left", Referent("image_rank", 2)),
-    ("the rightmost block", Referent("image_rank", -1)),
-    ("the block that is neither red nor blue", Referent("not_colours", ("red", "blue"))),
-    ("the block that is neither red nor yellow", Referent("not_colours", ("red", "yellow"))),
-    ("the block that is neither blue nor yellow", Referent("not_colours", ("blue", "yellow"))),
-)
+def _reasoning_phrases(noun: str) -> tuple[Phrase, ...]:
+    """References to one of three coloured `noun`s by knowledge (what colour things are), spatial inference in the
+    front image, and exclusion."""
+    return (
+        (f"the {noun} the colour of the sky", Referent("colour", "blue")),
+        (f"the {noun} the colour of the sea", Referent("colour", "blue")),
+        (f"the {noun} the colour of a ripe tomato", Referent("colour", "red")),
+        (f"the {noun} the colour of a fire engine", Referent("colour", "red")),
+        (f"the {noun} the colour of a banana", Referent("colour", "yellow")),
+        (f"the {noun} the colour of a lemon", Referent("colour", "yellow")),
+        (f"the leftmost {noun}", Referent("image_rank", 1)),
+        (f"the second {noun} from the left", Referent("image_rank", 2)),
+        (f"the rightmost {noun}", Referent("image_rank", -1)),
+        (f"the {noun} that is neither red nor blue", Referent("not_colours", ("red", "blue"))),
+        (f"the {noun} that is neither red nor yellow", Referent("not_colours", ("red", "yellow"))),
+        (f"the {noun} that is neither blue nor yellow", Referent("not_colours", ("blue", "yellow"))),
+    )
+
+
+REASONING_OBJECTS = _reasoning_phrases("block")
 PUSH_TEMPLATES_ID = (
     "push {object} to {destination}",
     "slide {object} onto {destination}",
@@ -171,6 +176,13 @@ ZONE_TEMPLATES_ID = (
 PUSH_TARGET_ID: tuple[Phrase, ...] = (
     ("the target", Referent("only")),
     ("the black target", Referent("only")),
+)
+# FetchReach-v4's ID sentences, naming one of three coloured targets (the instruction has no destination).
+REACH_TEMPLATES_ID = (
+    "move the gripper to {object}",
+    "reach for {object}",
+    "bring the end effector to {object}",
+    "touch {object} with the gripper",
 )
 # "left" and "right" in ID and paraphrase instructions are as seen in the front camera image (the viewer's side).
 ZONES_ID: tuple[Phrase, ...] = (
@@ -219,6 +231,19 @@ MULTI_OBJECT_INSTRUCTIONS: dict[str, dict[str, MultiObjectInstructions]] = {
             ),
         ),
     },
+    "FetchReachMulti-v0": {
+        "id": MultiObjectInstructions(REACH_TEMPLATES_ID, _colour_phrases("target", "dot")),
+        "paraphrase": MultiObjectInstructions(
+            (
+                "place the gripper tip on {object}",
+                "go to where {object} is",
+                "could you put the fingers on {object}?",
+                "steer the hand over to {object}",
+            ),
+            _colour_phrases("sphere", "ball"),
+        ),
+        "reasoning": MultiObjectInstructions(REACH_TEMPLATES_ID, _reasoning_phrases("target")),
+    },
 }
 
 
@@ -238,7 +263,7 @@ def multi_object_instruction_table() -> str:
             cells = [
                 "<br>".join(f"`{template}`" for template in instructions.templates),
                 "<br>".join(f"{text} ({_describe(ref)})" for text, ref in instructions.objects),
-                "<br>".join(f"{text} ({_describe(ref)})" for text, ref in instructions.destinations),
+                "<br>".join(f"{text} ({_describe(ref)})" for text, ref in instructions.destinations) or "–",
             ]
             lines.append(f"| `{task}` | {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
