@@ -312,7 +312,11 @@ def test_a_published_record_resumes_on_a_fresh_machine(tmp_path):
 def test_language_suite_covers_the_multi_object_tasks_and_reports_wrong_objects(tmp_path):
     budget = BUDGETS["standard"]
     cells, skipped = plan.plan_cells(budget, ("language",), plan.POLICIES, language_data=None)
-    assert {c.run.task for c in cells} == {"FetchPickPlaceZones-v0", "FetchPushMulti-v0"}
+    assert {c.run.task for c in cells} == {
+        "FetchPickPlaceZones-v0",
+        "FetchPushMulti-v0",
+        "FetchReachMulti-v0",
+    }
     assert {c.instruction_set for c in cells} == {"id", "paraphrase", "reasoning"}
     assert {(c.run.policy, c.run.variant) for c in cells} == {
         ("mantis", "language"),  # learns from the harness's scene QA of the task: needs no --language-data
@@ -320,7 +324,7 @@ def test_language_suite_covers_the_multi_object_tasks_and_reports_wrong_objects(
         ("act", "vanilla"),
         ("diffusion", "vanilla"),
     }
-    assert not skipped and len(cells) == 2 * 4 * 3
+    assert not skipped and len(cells) == 3 * 4 * 3
 
     out = no_bin_harness(tmp_path)
     out.check_budget()
@@ -475,7 +479,7 @@ def test_a_suite_can_be_split_by_ablation_variant_and_language_task(tmp_path):
     # The budget recorded by a split run keeps the variants and tasks of the runs before it.
     merged = store.merge_budget(dataclasses.asdict(BUDGETS["standard"]), dataclasses.asdict(budget))
     assert merged["ablation_variants"] == list(plan.ABLATIONS)
-    assert merged["language_tasks"] == ["FetchPickPlaceZones-v0", "FetchPushMulti-v0"]
+    assert merged["language_tasks"] == ["FetchPickPlaceZones-v0", "FetchPushMulti-v0", "FetchReachMulti-v0"]
     for wrong in (["--ablation-variants", "no_skip"], ["--language-tasks", "FetchPush-v4"]):
         with pytest.raises(SystemExit):
             cli.parse_args(wrong)

@@ -184,7 +184,8 @@ BUDGETS = {
         focus_task="FetchPickAndPlace-v4",
         speed_steps=10,
         speed_repeats=10,
-        language_tasks=("FetchPickPlaceZones-v0", "FetchPushMulti-v0"),
+        # FetchReachMulti-v0 asks for the named target only (no manipulation): a blind policy reaches one of three.
+        language_tasks=("FetchPickPlaceZones-v0", "FetchPushMulti-v0", "FetchReachMulti-v0"),
     ),
     "full": Budget(
         "full",
