@@ -1,10 +1,11 @@
 """Time one Mantis training step split into backbone / VAE / DVF / action head / backward, and select_action latency.
 
-    python benchmarks/train_step_time.py [--preset configs/policy/mantis_tiny.json] [--batch-size 8] [--steps 10]
+    python benchmarks/train_step_time.py [--preset configs/policy/mantis_tiny.json ...] [--batch-size 8] [--steps 10]
 
 Each component is timed on its own call (forward only), then a whole `forward` + backward + AdamW step is timed,
 so the split shows where a step goes; the frozen VAE encode is reported separately because the DVF target is the
-single largest fixed cost on CPU.
+single largest fixed cost on CPU. Several presets are timed one after the other in the same process, and each train
+step is also given as a multiple of the first preset's.
 """
 
 import argparse
@@ -115,16 +116,28 @@ def main(argv: list[str] | None = None) -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument(
-        "--preset", type=Path, default=Path(__file__).parents[1] / "configs/policy/mantis_tiny.json"
+        "--preset",
+        type=Path,
+        nargs="+",
+        default=[Path(__file__).parents[1] / "configs/policy/mantis_tiny.json"],
     )
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--steps", type=int, default=10)
     parser.add_argument("--front-size", type=int, default=128)
     parser.add_argument("--wrist-size", type=int, default=64)
     args = parser.parse_args(argv)
+    first_step_ms = None
+    for preset in args.preset:
+        step_ms = report_preset(preset, args)
+        first_step_ms = first_step_ms or step_ms
+        print(f"train step vs {args.preset[0].name}: {step_ms / first_step_ms:.2f}x")
+        sys.stdout.flush()
 
+
+def report_preset(preset: Path, args: argparse.Namespace) -> float:
+    """Print the figures of one preset; return its train step in ms."""
     torch.manual_seed(0)
-    policy = build_policy(args.preset, args.front_size, args.wrist_size, action_dim=4)
+    policy = build_policy(preset, args.front_size, args.wrist_size, action_dim=4)
     batch = make_batch(policy.config, args.batch_size, args.front_size, args.wrist_size, 4)
     policy.train()
     parts = forward_parts(policy, batch, args.steps)
@@ -133,7 +146,7 @@ def main(argv: list[str] | None = None) -> None:
     policy.eval()
     query_ms, per_step_ms = select_action_ms(policy, batch, args.steps)
     params = {name: count / 1e6 for name, count in component_parameters(policy).items()}
-    print(f"preset {args.preset.name}, batch {args.batch_size}, torch threads {torch.get_num_threads()}")
+    print(f"preset {preset.name}, batch {args.batch_size}, torch threads {torch.get_num_threads()}")
     print("parameters (M): " + ", ".join(f"{k} {v:.2f}" for k, v in params.items()))
     for name, ms in parts.items():
         print(f"  {name:<36} {ms:8.1f} ms  ({100 * ms / forward_ms:4.1f}% of forward)")
@@ -141,7 +154,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"train step (forward + backward + AdamW)  {step_ms:8.1f} ms")
     print(f"select_action latency, query step (batch 1)  {query_ms:8.1f} ms")
     print(f"select_action mean over a {policy.config.n_action_steps}-step chunk     {per_step_ms:8.1f} ms")
-    sys.stdout.flush()
+    return step_ms
 
 
 if __name__ == "__main__":

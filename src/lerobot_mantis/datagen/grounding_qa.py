@@ -31,6 +31,7 @@ from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
+import mujoco
 import numpy as np
 from PIL import Image
 
@@ -143,8 +144,11 @@ def _scene_things(env, camera: SceneCamera, task: str, block_colour: str) -> tup
         objects, _ = env.unwrapped.scene_facts()
         things = []
         for name, facts in zip(env.unwrapped.object_names, objects, strict=True):
-            pixels, _ = camera.pixels(data, model.geom(name).id, -1)
-            things.append(Thing("block", facts["colour"], data.site(name).xpos.copy(), pixels))
+            # Blocks are boxes (geoms); FetchReachMulti-v0's targets are visual-only spheres (sites).
+            geom = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name)
+            block_pixels, target_pixels = camera.pixels(data, geom, -1 if geom >= 0 else model.site(name).id)
+            kind, pixels = ("block", block_pixels) if geom >= 0 else ("target", target_pixels)
+            things.append(Thing(kind, facts["colour"], data.site(name).xpos.copy(), pixels))
         return things, gripper, opening
     things = []
     target_id = model.site("target0").id
@@ -218,25 +222,27 @@ def single_block_questions(
 
 
 def multi_object_grounding(things: list[Thing], gripper: Thing, rng: np.random.Generator) -> list[tuple]:
-    """(kind, question, answer, choices, truth) of one multi-object pose: each visible block's position and offset
-    from the gripper by colour, and which block is closest to the gripper."""
+    """(kind, question, answer, choices, truth) of one multi-object pose: each visible block's (or target's)
+    position and offset from the gripper by colour, and which one is closest to the gripper. Targets float, so
+    their positions have a height."""
     answer = _position_answer(gripper, with_height=True)
     text = str(rng.choice(POSITION_QUESTIONS["gripper"]))
     questions = [("gripper_position", text, answer, METRIC, parse_coordinates(answer).tolist())]
     colours = tuple(t.colour for t in things)
-    for block in things:
-        if block.pixels < MIN_VISIBLE_PIXELS:
+    noun = things[0].name
+    for thing in things:
+        if thing.pixels < MIN_VISIBLE_PIXELS:
             continue
-        answer = _position_answer(block, with_height=False)
-        text = f"Where is the {block.colour} block?"
-        questions.append(("block_position", text, answer, METRIC, parse_coordinates(answer).tolist()))
-        values = table_cm(block.position - gripper.position)
-        text = f"Where is the {block.colour} block relative to the gripper?"
-        questions.append(("block_from_gripper", text, coordinates_text(values), METRIC, values.tolist()))
+        answer = _position_answer(thing, with_height=noun == "target")
+        text = f"Where is the {thing.colour} {noun}?"
+        questions.append((f"{noun}_position", text, answer, METRIC, parse_coordinates(answer).tolist()))
+        values = table_cm(thing.position - gripper.position)
+        text = f"Where is the {thing.colour} {noun} relative to the gripper?"
+        questions.append((f"{noun}_from_gripper", text, coordinates_text(values), METRIC, values.tolist()))
     distances = [np.linalg.norm(t.position - gripper.position) for t in things]
     order = np.argsort(distances)
     if distances[order[1]] - distances[order[0]] > 0.03:
-        text = "Which block is closest to the gripper?"
+        text = f"Which {noun} is closest to the gripper?"
         questions.append(("closest", text, things[order[0]].colour, colours, None))
     return questions
 
