@@ -42,20 +42,25 @@ def predicted_side(policy: MantisPolicy, batch: dict) -> torch.Tensor:
     return (chunk[..., 0].mean(1) > 0).long()
 
 
-def test_actions_follow_the_image_after_a_short_training():
-    torch.manual_seed(0)
-    policy = MantisPolicy(tiny_config())
+def train(policy: MantisPolicy, draw_batch) -> dict:
+    """`STEPS` steps of the preset's optimizer on batches from `draw_batch(generator)`; the last step's parts."""
     preset = policy.config.get_optimizer_preset()
     optimizer = preset.build(policy.get_optim_params())
     generator = torch.Generator().manual_seed(1)
     for _ in range(STEPS):
-        batch, _ = scenes(BATCH, generator, policy.config.chunk_size)
         policy.train()
-        loss, parts = policy.forward(batch)
+        loss, parts = policy.forward(draw_batch(generator))
         optimizer.zero_grad()
         loss.backward()
         torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
         optimizer.step()
+    return parts
+
+
+def test_actions_follow_the_image_after_a_short_training():
+    torch.manual_seed(0)
+    policy = MantisPolicy(tiny_config())
+    parts = train(policy, lambda generator: scenes(BATCH, generator, policy.config.chunk_size)[0])
 
     held_out, side = scenes(64, torch.Generator().manual_seed(2), policy.config.chunk_size)
     # Which path carries the decision: the chunk change from rolling only the [ACT] states (or only the visual skip

@@ -6,7 +6,8 @@ Mantis fine-tunes a *pretrained* VLM; the tiny preset cannot download one, so th
 ``Qwen2_5_VLForConditionalGeneration`` (ViT + merger + LLM, the architecture of ``--preset``'s ``vlm_config``) and
 its offline processor, trained with the next-token loss on the answers (`ConversationModel.loss`, the same loss
 and packing as Mantis's language supervision) of the set `mantis-grounding-qa` writes (generated into ``--data``
-first when that folder does not exist). The frames are resized exactly as the policy resizes its cameras
+first when that folder does not exist), plus ``--localisation-weight`` × a direct localisation loss on the visual
+tokens (`LocalisationReadout`, dropped after pretraining). The frames are resized exactly as the policy resizes its cameras
 (`resize_center_crop` to ``primary_image_size`` / ``wrist_image_size``), so the backbone sees the same pixels in
 pretraining and in policy training.
 
@@ -29,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from diffusers.optimization import get_cosine_schedule_with_warmup
+from torch import Tensor, nn
 from tqdm import tqdm
 from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
@@ -53,12 +55,14 @@ def at_camera_sizes(conversation: Conversation, primary_size: int, wrist_size: i
 
 
 class PretrainingData:
-    """The training and held-out conversations of a grounding set, with frames at the policy's camera sizes; a
-    training conversation keeps `turns` of its questions, drawn at random each time it is drawn."""
+    """The training and held-out conversations of one or more grounding sets, with frames at the policy's camera
+    sizes; a training conversation keeps `turns` of its questions, drawn at random each time it is drawn."""
 
-    def __init__(self, root: Path, primary_size: int, wrist_size: int, turns: int):
-        self.train = ConversationDataset(root / "train")
-        self.heldout = ConversationDataset(root / "heldout")
+    def __init__(self, roots: list[Path], primary_size: int, wrist_size: int, turns: int):
+        self.train, self.heldout = (ConversationDataset(roots[0] / split) for split in ("train", "heldout"))
+        for root in roots[1:]:
+            self.train.items += ConversationDataset(root / "train").items
+            self.heldout.items += ConversationDataset(root / "heldout").items
         self.sizes = (primary_size, wrist_size)
         self.turns = turns
 
@@ -114,6 +118,35 @@ class PretrainingData:
         return poses
 
 
+class LocalisationReadout(nn.Module):
+    """A linear read-out from the primary image's visual tokens (ViT + merger output, flattened) to the gripper's
+    xyz and, where the pose shows one, the single block's xy, in decimetres; used only during pretraining.
+
+    The next-token loss reaches the ViT through the random LLM, which at first averages the prompt: the ViT then
+    learns where things are slowly. This direct loss makes the visual tokens localise from the first steps, as a
+    detection head does in VLM pretraining; it is dropped afterwards and the saved model is a plain Qwen2.5-VL.
+    """
+
+    def __init__(self, vlm: Qwen2_5_VLForConditionalGeneration, primary_tokens: int):
+        super().__init__()
+        self.primary_tokens = primary_tokens
+        self.linear = nn.Linear(primary_tokens * vlm.config.text_config.hidden_size, 5)
+        self.tokens: Tensor | None = None
+        # The merger's output is every image's visual tokens, in prompt order: keep it from the loss's own forward.
+        vlm.model.visual.merger.register_forward_hook(
+            lambda module, args, output: setattr(self, "tokens", output)
+        )
+
+    def loss(self, conversations: list[Conversation]) -> Tensor:
+        """MSE of the read-out on the conversations of the forward that just ran (each: primary image first)."""
+        per_sample = self.tokens.view(len(conversations), -1, self.tokens.shape[-1])
+        primary = per_sample[:, : self.primary_tokens].flatten(1)
+        positions = [c.meta["positions"] for c in conversations]
+        truth = torch.tensor([p.get("block", [0.0, 0.0])[:2] + p["gripper"] for p in positions]) / 10
+        seen = torch.tensor([[float("block" in p)] * 2 + [1.0] * 3 for p in positions])
+        return ((self.linear(primary) - truth) ** 2 * seen).sum() / seen.sum()
+
+
 def build_tiny_vlm(preset: Path, seed: int, vocab_size: int):
     """The preset's random-init Qwen2.5-VL with a `vocab_size` vocabulary, its offline processor (BPE merges learnt
     on the grounding questions too), and the preset's camera sizes."""
@@ -144,7 +177,7 @@ def build_tiny_vlm(preset: Path, seed: int, vocab_size: int):
     return vlm, processor, (config["primary_image_size"], config["wrist_image_size"])
 
 
-def plot_losses(path: Path, losses: list[float]) -> None:
+def plot_losses(path: Path, losses: list[float], localisation_losses: list[float]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -166,7 +199,7 @@ def plot_losses(path: Path, losses: list[float]) -> None:
 
 
 def pretrain_vlm(
-    data: Path,
+    data: list[Path],
     output: Path,
     steps: int = 2000,
     batch_size: int = 16,
@@ -174,6 +207,7 @@ def pretrain_vlm(
     warmup_steps: int = 100,
     turns: int = 4,
     vocab_size: int = 768,
+    localisation_weight: float = 1.0,
     seed: int = 0,
     preset: Path = DEFAULT_PRESET,
     save_every: int = 250,
@@ -181,20 +215,29 @@ def pretrain_vlm(
     progress: bool = True,
 ) -> dict:
     """Train (or resume), save the model and processor to `output`, evaluate on the held-out set; return the report."""
-    data, output = Path(data), Path(output)
+    data, output = [Path(root) for root in data], Path(output)
     if (output / "model.safetensors").exists():
         raise FileExistsError(f"{output} already holds a model: pass a new --output or delete it first.")
     started = time.monotonic()
-    if not data.exists():
-        generate_grounding_qa(data, progress=progress)
+    if not data[0].exists() and len(data) == 1:
+        generate_grounding_qa(data[0], progress=progress)
     generated = time.monotonic()
     vlm, processor, sizes = build_tiny_vlm(Path(preset), seed, vocab_size)
     chat = ConversationModel(vlm, processor, max_tokens=2048)
     dataset = PretrainingData(data, *sizes, turns)
-    optimizer = torch.optim.AdamW(vlm.parameters(), lr=lr, weight_decay=0.01)
+    factor = processor.image_processor.patch_size * processor.image_processor.merge_size
+    readout = LocalisationReadout(vlm, (sizes[0] // factor) ** 2)
+    parameters = [*vlm.parameters(), *readout.parameters()]
+    optimizer = torch.optim.AdamW(parameters, lr=lr, weight_decay=0.01)
     schedule = get_cosine_schedule_with_warmup(optimizer, warmup_steps, steps)
     generator = torch.Generator().manual_seed(seed)
-    arguments = {"data": str(data), "steps": steps, "batch_size": batch_size, "lr": lr, "seed": seed}
+    arguments = {
+        "data": [str(root) for root in data],
+        "steps": steps,
+        "batch_size": batch_size,
+        "lr": lr,
+        "seed": seed,
+    }
     arguments |= {
         "warmup_steps": warmup_steps,
         "turns": turns,
@@ -202,6 +245,7 @@ def pretrain_vlm(
         "preset": str(preset),
     }
     losses: list[float] = []
+    localisation_losses: list[float] = []
     resume = output / "resume.pt"
     if resume.exists():
         state = torch.load(resume, weights_only=False)
@@ -211,33 +255,44 @@ def pretrain_vlm(
                 "to resume, or delete it to start over."
             )
         vlm.load_state_dict(state["model"])
+        readout.load_state_dict(state["readout"])
         optimizer.load_state_dict(state["optimizer"])
         schedule.load_state_dict(state["schedule"])
         generator.set_state(state["generator"])
-        losses = state["losses"]
+        losses, localisation_losses = state["losses"], state["localisation_losses"]
     output.mkdir(parents=True, exist_ok=True)
     vlm.train()
     bar = tqdm(
         range(len(losses), steps), desc="pretrain VLM", disable=not progress, initial=len(losses), total=steps
     )
     for step in bar:
-        loss = chat.loss(dataset.batch(batch_size, generator))
+        batch = dataset.batch(batch_size, generator)
+        loss = chat.loss(batch)
+        localisation = readout.loss(batch)
         optimizer.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(vlm.parameters(), 1.0)
+        (loss + localisation_weight * localisation).backward()
+        torch.nn.utils.clip_grad_norm_(parameters, 1.0)
         optimizer.step()
         schedule.step()
         losses.append(loss.item())
-        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+        localisation_losses.append(localisation.item())
+        bar.set_postfix(
+            loss=f"{np.mean(losses[-20:]):.3f}", localisation=f"{np.mean(localisation_losses[-20:]):.3f}"
+        )
         if (step + 1) % save_every == 0 and step + 1 < steps:
-            state = {"arguments": arguments, "model": vlm.state_dict(), "optimizer": optimizer.state_dict()}
-            state |= {"schedule": schedule.state_dict(), "generator": generator.get_state(), "losses": losses}
+            state = {"arguments": arguments, "model": vlm.state_dict(), "readout": readout.state_dict()}
+            state |= {"optimizer": optimizer.state_dict(), "schedule": schedule.state_dict()}
+            state |= {
+                "generator": generator.get_state(),
+                "losses": losses,
+                "localisation_losses": localisation_losses,
+            }
             torch.save(state, resume)
     trained = time.monotonic()
     vlm.eval()
     vlm.save_pretrained(output)
     processor.save_pretrained(output)
-    plot_losses(output / "loss_curve.png", losses)
+    plot_losses(output / "loss_curve.png", losses, localisation_losses)
     report = {
         **arguments,
         "threads": torch.get_num_threads(),
@@ -245,6 +300,7 @@ def pretrain_vlm(
         "train_conversations": len(dataset.train),
         "final_loss_mean_last_100": round(float(np.mean(losses[-100:])), 4),
         "losses": [round(value, 4) for value in losses],
+        "localisation_losses": [round(value, 4) for value in localisation_losses],
         "data_seconds": round(generated - started, 1),
         "train_seconds": round(trained - generated, 1),
     }
@@ -261,7 +317,11 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry point of `mantis-pretrain-vlm`."""
     parser = argparse.ArgumentParser(prog="mantis-pretrain-vlm", description=__doc__.split("\n\n")[0])
     parser.add_argument(
-        "--data", type=Path, required=True, help="a mantis-grounding-qa set (generated if missing)"
+        "--data",
+        type=Path,
+        nargs="+",
+        required=True,
+        help="mantis-grounding-qa sets (a single one is generated with the defaults if missing)",
     )
     parser.add_argument("--output", type=Path, required=True, help="folder for the pretrained model")
     parser.add_argument("--steps", type=int, default=2000)
@@ -270,6 +330,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup-steps", type=int, default=100)
     parser.add_argument("--turns", type=int, default=4, help="questions kept per training conversation")
     parser.add_argument("--vocab-size", type=int, default=768, help="LLM vocabulary (the tokenizer must fit)")
+    parser.add_argument(
+        "--localisation-weight",
+        type=float,
+        default=1.0,
+        help="weight of the visual tokens' localisation loss",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--preset", type=Path, default=DEFAULT_PRESET, help="tiny preset whose vlm_config to train"
@@ -287,6 +353,7 @@ def main(argv: list[str] | None = None) -> int:
             args.warmup_steps,
             args.turns,
             args.vocab_size,
+            args.localisation_weight,
             args.seed,
             args.preset,
             args.save_every,
