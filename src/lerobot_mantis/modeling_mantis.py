@@ -396,9 +396,10 @@ class MantisPolicy(PreTrainedPolicy):
         """`spread_act` and `spread_visual`: the relative spread across the batch of the [ACT] states and visual
         tokens as inference sees them, i.e. of the samples whose cameras the step's camera dropout left intact
         (a blanked image makes its sample an outlier and inflates the spread). With fewer than two intact samples
-        they come from a no-grad pass of the backbone without camera dropout."""
+        in a batch of several they come from a no-grad pass of the backbone without camera dropout; a batch of one
+        has no spread (0)."""
         intact = None if cameras_kept is None else cameras_kept.all(1).to(encoded.action_states.device)
-        if intact is not None and int(intact.sum()) < 2:
+        if intact is not None and int(intact.sum()) < 2 <= len(intact):
             with torch.no_grad():
                 encoded, intact = self.encode(batch, gap=gaps), None
         act, visual = encoded.action_states, encoded.visual_tokens
