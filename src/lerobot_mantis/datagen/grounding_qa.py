@@ -6,7 +6,7 @@ gripper poses per layout, renders the front and wrist cameras there, and asks wh
 
 * metric questions, answered in table centimetres (``x`` away from the robot, ``y`` to the robot's left, ``z`` above
   the table top, origin at the centre of the block and target range): where the block, the gripper and the target
-  are, and where one is relative to another (``"x 7 y -3 z -8"``);
+  are, and where one is relative to another (``"x +7 y -3 z -8"``);
 * multiple-choice questions: the block's colour, whether the gripper is open, whether it holds the block, which
   side of the block the target is on in the picture, whether the gripper is nearer the block or the target; on the
   multi-object tasks, where each coloured block is and which one is closest to the gripper.
@@ -94,7 +94,7 @@ def grounding_corpus() -> tuple[str, ...]:
         " ".join((*BLOCK_COLOURS, "yes", "no", "left", "right", "block", "target")),
     ]
     numbers = [
-        " ".join(f"{axis} {value}" for axis in "xyz")
+        " ".join(f"{axis} {value:+d}" for axis in "xyz")
         for value in range(-COORDINATE_RANGE, COORDINATE_RANGE + 1)
     ]
     return tuple(questions + numbers)
@@ -116,12 +116,14 @@ def table_cm(offset: np.ndarray) -> np.ndarray:
 
 
 def coordinates_text(values: np.ndarray) -> str:
-    """The metric answer: ``"x 12 y -3"`` (or with ``z``) from whole centimetres."""
-    return " ".join(f"{axis} {int(v)}" for axis, v in zip("xyz", values, strict=False))
+    """The metric answer: ``"x +12 y -3"`` (or with ``z``) from whole centimetres. Every number carries its sign:
+    the byte-level tokenizer splits a minus off its digits, and with the sign of positive numbers left implicit a
+    greedy answer would start almost every coordinate with the one likely token ``"-"``."""
+    return " ".join(f"{axis} {int(v):+d}" for axis, v in zip("xyz", values, strict=False))
 
 
 def parse_coordinates(text: str) -> np.ndarray | None:
-    """The numbers of a metric answer ``"x 12 y -3"`` (None when it is not one)."""
+    """The numbers of a metric answer ``"x +12 y -3"`` (None when it is not one)."""
     words = text.split()
     if not words or len(words) % 2 or any(axis not in ("x", "y", "z") for axis in words[::2]):
         return None
