@@ -171,9 +171,15 @@ def positions_cm(things: list[Thing], gripper: Thing) -> dict[str, list[float]]:
     return {name: np.round((t.position - TABLE_ORIGIN) * 100, 2).tolist() for name, t in named.items()}
 
 
-def _position_answer(thing: Thing, with_height: bool) -> str:
+def _table_position(thing: Thing, with_height: bool) -> np.ndarray:
+    """`thing`'s centre in whole table cm: xyz, or xy for a block on the table."""
     values = table_cm(thing.position - TABLE_ORIGIN)
-    return coordinates_text(values if with_height else values[:2])
+    return values if with_height else values[:2]
+
+
+def _metric_question(kind: str, text: str, values: np.ndarray) -> tuple:
+    """(kind, question, answer, choices, truth) of a question answered by the coordinates `values`."""
+    return (kind, text, coordinates_text(values), METRIC, values.tolist())
 
 
 def single_block_questions(
@@ -185,16 +191,12 @@ def single_block_questions(
     seen["gripper"] = gripper
     questions = []
     for name, thing in seen.items():
-        answer = _position_answer(thing, with_height=name != "block")
         text = str(rng.choice(POSITION_QUESTIONS[name]))
-        questions.append((f"{name}_position", text, answer, METRIC, parse_coordinates(answer).tolist()))
+        questions.append(_metric_question(f"{name}_position", text, _table_position(thing, name != "block")))
     for (name, origin), texts in OFFSET_QUESTIONS.items():
         if name in seen and origin in seen:
             values = table_cm(seen[name].position - seen[origin].position)
-            answer = coordinates_text(values)
-            questions.append(
-                (f"{name}_from_{origin}", str(rng.choice(texts)), answer, METRIC, values.tolist())
-            )
+            questions.append(_metric_question(f"{name}_from_{origin}", str(rng.choice(texts)), values))
     if opening > OPEN_ABOVE:
         questions.append(("gripper_open", "Is the gripper open?", "yes", ("yes", "no"), None))
     elif opening < CLOSED_BELOW:
@@ -227,20 +229,18 @@ def multi_object_grounding(things: list[Thing], gripper: Thing, rng: np.random.G
     """(kind, question, answer, choices, truth) of one multi-object pose: each visible block's (or target's)
     position and offset from the gripper by colour, and which one is closest to the gripper. Targets float, so
     their positions have a height."""
-    answer = _position_answer(gripper, with_height=True)
     text = str(rng.choice(POSITION_QUESTIONS["gripper"]))
-    questions = [("gripper_position", text, answer, METRIC, parse_coordinates(answer).tolist())]
+    questions = [_metric_question("gripper_position", text, _table_position(gripper, True))]
     colours = tuple(t.colour for t in things)
     noun = things[0].name
     for thing in things:
         if thing.pixels < MIN_VISIBLE_PIXELS:
             continue
-        answer = _position_answer(thing, with_height=noun == "target")
         text = f"Where is the {thing.colour} {noun}?"
-        questions.append((f"{noun}_position", text, answer, METRIC, parse_coordinates(answer).tolist()))
-        values = table_cm(thing.position - gripper.position)
+        questions.append(_metric_question(f"{noun}_position", text, _table_position(thing, noun == "target")))
         text = f"Where is the {thing.colour} {noun} relative to the gripper?"
-        questions.append((f"{noun}_from_gripper", text, coordinates_text(values), METRIC, values.tolist()))
+        offset = table_cm(thing.position - gripper.position)
+        questions.append(_metric_question(f"{noun}_from_gripper", text, offset))
     distances = [np.linalg.norm(t.position - gripper.position) for t in things]
     order = np.argsort(distances)
     if distances[order[1]] - distances[order[0]] > 0.03:

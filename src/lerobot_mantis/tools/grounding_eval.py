@@ -60,7 +60,8 @@ def grounding_report(chat: ConversationModel, items: list[Conversation], per_kin
 
 
 def fit_ridge(train_x: Tensor, train_y: Tensor, val_x: Tensor, val_y: Tensor) -> Callable[[Tensor], Tensor]:
-    """A ridge read-out from standardised features, its strength picked by the validation error; refit on train."""
+    """A ridge read-out fitted on standardised training features, its strength the one with the lowest validation
+    error."""
     mean, std = train_x.mean(0), train_x.std(0) + 1e-6
     target_mean = train_y.mean(0)
 

@@ -34,6 +34,7 @@ from torch import Tensor, nn
 from tqdm import tqdm
 from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 
+from lerobot_mantis.configuration_mantis import MantisConfig
 from lerobot_mantis.datagen.grounding_qa import generate_grounding_qa, grounding_corpus
 from lerobot_mantis.language.conversation_model import ConversationModel
 from lerobot_mantis.language.conversations import Conversation, ConversationDataset
@@ -154,27 +155,27 @@ def build_tiny_vlm(preset: Path, seed: int, vocab_size: int):
         raise FileNotFoundError(
             f"--preset {preset} not found: run from the repository root or pass --preset <path to mantis_tiny.json>."
         )
-    config = json.loads(preset.read_text())
-    if config.get("vlm_config") is None:
+    config = MantisConfig.from_preset(preset)
+    if config.vlm_config is None:
         raise ValueError(
             f"--preset {preset} has no vlm_config: pass the from-scratch tiny preset, mantis_tiny.json."
         )
     processor = build_offline_processor(
         vocab_size=vocab_size,
-        min_pixels=config["min_pixels"],
-        max_pixels=config["max_pixels"],
-        image_token_id=config["vlm_config"]["image_token_id"],
+        min_pixels=config.min_pixels,
+        max_pixels=config.max_pixels,
+        image_token_id=config.vlm_config["image_token_id"],
         extra_corpus=grounding_corpus(),
     )
     if len(processor.tokenizer) > vocab_size:
         raise ValueError(
             f"--vocab-size {vocab_size} is below the tokenizer's {len(processor.tokenizer)} entries."
         )
-    vlm_config = Qwen2_5_VLConfig.from_dict(config["vlm_config"])
+    vlm_config = Qwen2_5_VLConfig.from_dict(config.vlm_config)
     vlm_config.text_config.vocab_size = vocab_size
     torch.manual_seed(seed)
     vlm = Qwen2_5_VLForConditionalGeneration._from_config(vlm_config, attn_implementation="sdpa")
-    return vlm, processor, (config["primary_image_size"], config["wrist_image_size"])
+    return vlm, processor, (config.primary_image_size, config.wrist_image_size)
 
 
 def plot_losses(path: Path, losses: list[float], localisation_losses: list[float]) -> None:
