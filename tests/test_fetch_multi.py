@@ -10,6 +10,7 @@ import pytest
 from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.datasets import LeRobotDataset
 from lerobot_eval_rollout import ExpertOnGroundTruth, eval_rollout
+from rendered_colours import colour_columns
 
 from lerobot_mantis.datagen.record import main as record_main
 from lerobot_mantis.datagen.record import record_dataset
@@ -26,14 +27,9 @@ from lerobot_mantis.envs.instructions import (
 BLOCK_TASKS = PUSH, ZONES = "FetchPushMulti-v0", "FetchPickPlaceZones-v0"
 README = Path(__file__).parents[1] / "src" / "lerobot_mantis" / "envs" / "README_multi_object.md"
 SEEDS = range(1000, 1020)
+
+
 # Pixel masks of the block colours in the rendered front view (the robot's blue is much greener than the block's).
-COLOUR_MASKS = {
-    "red": lambda r, g, b: (r > 120) & (g < 60) & (b < 60),
-    "blue": lambda r, g, b: (b > 100) & (r < 60) & (2 * g < b),
-    "yellow": lambda r, g, b: (r > 150) & (g > 120) & (b < 60),
-}
-
-
 @pytest.fixture(scope="module", params=BLOCK_TASKS)
 def state_env(request):
     """A state-only (unrendered) multi-object env, as gym.make gives it."""
@@ -186,12 +182,7 @@ def test_colours_and_left_to_right_order_match_the_rendered_front_view(task):
     try:
         for seed in range(6):
             observation, _ = env.reset(seed=seed)
-            r, g, b = (observation["pixels"]["front"][..., channel].astype(int) for channel in range(3))
-            columns = {}
-            for colour, mask in COLOUR_MASKS.items():
-                rows, cols = np.nonzero(mask(r, g, b))
-                assert len(cols) >= 15, f"the {colour} block is not clearly visible (seed {seed})"
-                columns[colour] = cols.mean()
+            columns = colour_columns(observation["pixels"]["front"], "block", seed)
             left_to_right = [
                 block_named(f"the {colour} block", "id") for colour in sorted(columns, key=columns.get)
             ]

@@ -10,6 +10,7 @@ from lerobot.configs.eval import EvalPipelineConfig
 from lerobot.datasets import LeRobotDataset
 from lerobot_eval_rollout import ExpertOnGroundTruth, eval_rollout
 from PIL import Image
+from rendered_colours import colour_columns
 
 from lerobot_mantis.datagen.multi_object_qa import BLOCK_NOUNS, RANK_WORDS
 from lerobot_mantis.datagen.record import record_dataset
@@ -34,14 +35,9 @@ from lerobot_mantis.tools.pretrain_dcae import DCAE_TASKS
 
 TASK = "FetchReachMulti-v0"
 SEEDS = range(1000, 1020)
+
+
 # Pixel masks of the target colours in the rendered front view (the robot's blue is much greener than the targets').
-COLOUR_MASKS = {
-    "red": lambda r, g, b: (r > 120) & (g < 60) & (b < 60),
-    "blue": lambda r, g, b: (b > 100) & (r < 60) & (2 * g < b),
-    "yellow": lambda r, g, b: (r > 150) & (g > 120) & (b < 60),
-}
-
-
 @pytest.fixture(scope="module")
 def state_env():
     """The state-only (unrendered) env, as gym.make gives it."""
@@ -164,12 +160,7 @@ def test_colours_and_left_to_right_order_match_the_rendered_front_view():
     try:
         for seed in range(4):
             observation, _ = env.reset(seed=seed)
-            r, g, b = (observation["pixels"]["front"][..., channel].astype(int) for channel in range(3))
-            columns = {}
-            for colour, mask in COLOUR_MASKS.items():
-                _, cols = np.nonzero(mask(r, g, b))
-                assert len(cols) >= 15, f"the {colour} target is not clearly visible (seed {seed})"
-                columns[colour] = cols.mean()
+            columns = colour_columns(observation["pixels"]["front"], "target", seed)
             left_to_right = [named(f"the {colour} target") for colour in sorted(columns, key=columns.get)]
             assert [
                 named("the leftmost target"),
@@ -227,9 +218,9 @@ def test_scene_qa_asks_about_the_targets(tmp_path):
         assert not any(noun in question.split() for noun in BLOCK_NOUNS), question  # there are no blocks
         assert not any(text in question for text in unseen)
     for scene in range(3):
-        front = np.asarray(Image.open(root / "images" / "scene_qa" / f"{scene:06d}_front.png")).astype(int)
-        r, g, b = np.moveaxis(front, -1, 0)
-        columns = {c: np.nonzero(COLOUR_MASKS[c](r, g, b))[1].mean() for c in OBJECT_COLOURS}
+        columns = colour_columns(
+            Image.open(root / "images" / "scene_qa" / f"{scene:06d}_front.png"), "target", scene
+        )
         ranks = [item for item in items if item["scene"] == scene and item["kind"] == "rank"]
         assert [item["messages"][-1]["content"] for item in ranks] == sorted(OBJECT_COLOURS, key=columns.get)
         assert all(w in i["messages"][0]["content"] for i, w in zip(ranks, RANK_WORDS.values(), strict=True))

@@ -415,15 +415,7 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry point of `mantis-grounding-qa`."""
     args = _parse_args(argv)
     try:
-        summary = generate_grounding_qa(
-            args.root,
-            args.train_seeds,
-            args.heldout_seeds,
-            args.layouts_per_seed,
-            args.poses_per_layout,
-            tuple(args.tasks),
-            args.seed,
-        )
+        summary = generate_grounding_qa(**vars(args))
     except (ValueError, FileExistsError) as error:
         print(f"mantis-grounding-qa: error: {error}", file=sys.stderr)
         return 2

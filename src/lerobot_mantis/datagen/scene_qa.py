@@ -257,9 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     """Console entry point of `mantis-scene-qa`."""
     args = _parse_args(argv)
     try:
-        summary = generate_scene_qa(
-            args.root, args.scenes, args.seed, args.task, args.front_size, args.wrist_size
-        )
+        summary = generate_scene_qa(**vars(args))
     except (ValueError, FileExistsError) as error:
         print(f"mantis-scene-qa: error: {error}", file=sys.stderr)
         return 2

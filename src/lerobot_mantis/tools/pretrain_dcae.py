@@ -263,18 +263,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = parser.parse_args(argv)
     try:
-        report = pretrain_dcae(
-            args.output,
-            args.scenes,
-            args.heldout_scenes,
-            args.frames_per_scene,
-            args.steps,
-            args.batch_size,
-            args.lr,
-            args.seed,
-            args.tasks,
-            args.frames_cache,
-        )
+        report = pretrain_dcae(**vars(args))
     except (ValueError, FileExistsError) as error:
         print(f"mantis-pretrain-vae: error: {error}", file=sys.stderr)
         return 2

@@ -342,24 +342,12 @@ def main(argv: list[str] | None = None) -> int:
         "--preset", type=Path, default=DEFAULT_PRESET, help="tiny preset whose vlm_config to train"
     )
     parser.add_argument("--save-every", type=int, default=250, help="steps between resume points")
-    parser.add_argument("--no-eval", action="store_true", help="skip the held-out evaluation")
+    parser.add_argument(
+        "--no-eval", dest="evaluate", action="store_false", help="skip the held-out evaluation"
+    )
     args = parser.parse_args(argv)
     try:
-        report = pretrain_vlm(
-            args.data,
-            args.output,
-            args.steps,
-            args.batch_size,
-            args.lr,
-            args.warmup_steps,
-            args.turns,
-            args.vocab_size,
-            args.localisation_weight,
-            args.seed,
-            args.preset,
-            args.save_every,
-            evaluate=not args.no_eval,
-        )
+        report = pretrain_vlm(**vars(args))
     except (ValueError, FileExistsError, FileNotFoundError) as error:
         print(f"mantis-pretrain-vlm: error: {error}", file=sys.stderr)
         return 2
