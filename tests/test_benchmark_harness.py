@@ -651,12 +651,13 @@ def test_targets_are_judged_from_the_summary():
         _entry("language", "act", "state", 0.2, task=zones, wrong_object=0.4),
         _entry("language", "diffusion", "state", 0.0, task=zones, wrong_object=0.0),
         _entry("language", "act", "state", 0.0, task=push_multi, wrong_object=0.2),
+        _entry("language", "act", "state", 0.3, task="FetchReachMulti-v0", wrong_object=0.6),
     ]
     budget = {
         "fetch_tasks": ["FetchPickAndPlace-v4"],
         "focus_task": "FetchPickAndPlace-v4",
         "ablation_seeds": [0, 1, 2],
-        "language_tasks": [zones, push_multi],
+        "language_tasks": [zones, push_multi, "FetchReachMulti-v0"],
     }
     verdicts = {v["target"]: v for v in judge_targets({"budget": budget, "cells": cells})}
     state = verdicts["FetchPickAndPlace-v4: Mantis-tiny (state) ≥ ACT + 5"]
@@ -681,6 +682,8 @@ def test_targets_are_judged_from_the_summary():
     knocks = verdicts[f"{push_multi}: act moves the wrong block at chance (66.7 % of its attempts)"]
     # 100 % wrong of 20: with no placement the share says nothing about a choice among blocks.
     assert knocks["status"] == "not met" and knocks["gap"].startswith("it placed no block")
+    reach = verdicts["FetchReachMulti-v0: act reaches the wrong target at chance (66.7 % of its attempts)"]
+    assert reach["status"] == "met" and "66.7 % wrong" in reach["measured"]  # 60 wrong of 90 attempts
 
 
 def test_the_ablation_verdict_carries_the_variants_held_out_action_error():

@@ -174,19 +174,27 @@ def language_targets(cells: list[dict], tasks: list[str]) -> list[dict]:
 
 
 def _wrong_object_target(task: str, policy: str, cell: dict | None) -> dict:
-    """An instruction-blind policy's share of wrong blocks among the episodes that moved a block to its end."""
-    target = f"{task}: {policy} moves the wrong block at chance ({_pct(WRONG_OBJECT_CHANCE)} of its attempts)"
+    """An instruction-blind policy's share of wrong objects among the episodes that ended at an object."""
+    # A reach task's objects are targets the gripper goes to; the other language tasks move blocks.
+    noun, verb, moved, done = (
+        ("target", "reaches", "reached", "reached")
+        if "Reach" in task
+        else ("block", "moves", "moved", "placed")
+    )
+    target = (
+        f"{task}: {policy} {verb} the wrong {noun} at chance ({_pct(WRONG_OBJECT_CHANCE)} of its attempts)"
+    )
     if cell is None or cell["wrong_object"] is None:
         return _missing(target, "its `id` cell with wrong-object flags")
     attempts = cell["wrong_object"] + cell["success"]
     if attempts == 0:
-        return _verdict(target, "no block moved in any episode", False, "no attempt to judge")
+        return _verdict(target, f"no {noun} {moved} in any episode", False, "no attempt to judge")
     share = cell["wrong_object"] / attempts
     measured = f"wrong {_pct(cell['wrong_object'])}, success {_pct(cell['success'])}: {_pct(share)} wrong"
     if cell["success"] == 0:
-        # Without one placement, every flag is a block knocked while failing: no choice among blocks to judge.
+        # Without one success, every flag is an object touched while failing: no choice among them to judge.
         return _verdict(
-            target, measured, False, "it placed no block, so its flags show no choice among blocks"
+            target, measured, False, f"it {done} no {noun}, so its flags show no choice among {noun}s"
         )
     met = abs(share - WRONG_OBJECT_CHANCE) <= WRONG_OBJECT_TOLERANCE
     return _verdict(target, measured, met, f"{100 * (share - WRONG_OBJECT_CHANCE):+.1f} points from chance")
