@@ -28,7 +28,7 @@ from train_step_time import build_policy, make_batch, select_action_ms, timed  #
 
 from lerobot_mantis.checkpoint.files import refuse_non_finite  # noqa: E402
 from lerobot_mantis.envs import FetchPixelObservation  # noqa: E402
-from lerobot_mantis.training import stages  # noqa: E402
+from lerobot_mantis.training import optimizer as mantis_optimizer  # noqa: E402
 
 PRESET = Path(__file__).resolve().parents[1] / "configs/policy/mantis_tiny.json"
 
@@ -54,7 +54,7 @@ def train_steps(policy, batch, rounds: int) -> tuple[float, float, float]:
     """(step without, step with the gradient check, the gradient check alone) in ms."""
     optimizer = policy.config.get_optimizer_preset().build(policy.get_optim_params())
     hooks = optimizer._optimizer_step_pre_hooks
-    check_id = next(i for i, hook in hooks.items() if hook is stages._refuse_non_finite_gradients)
+    check_id = next(i for i, hook in hooks.items() if hook is mantis_optimizer._refuse_non_finite_gradients)
     check = hooks.pop(check_id)
 
     def step():

@@ -8,7 +8,8 @@
 - `import lerobot_mantis` registers the policy, env and processor step and does nothing else: it sets no
   environment variable and loads neither the model nor the simulators' tools.
 
-Imports under `if TYPE_CHECKING:` are annotations only and are not counted.
+Imports under `if TYPE_CHECKING:` are annotations only: the layer rules do not count them, the cycle check does
+(a module that names another's type still depends on it).
 """
 
 import ast
@@ -42,10 +43,12 @@ def _is_type_checking_block(node: ast.AST) -> bool:
     return isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
 
 
-def imported_modules(path: Path) -> set[str]:
-    """Every module `path` imports at run time (absolute names; relative imports resolved)."""
-    tree = ast.parse(path.read_text())
-    skipped = {id(n) for block in ast.walk(tree) if _is_type_checking_block(block) for n in ast.walk(block)}
+def imported_modules(path: Path, annotations: bool = False, source: str | None = None) -> set[str]:
+    """Every module `path` (or `source` standing in for its text) imports at run time, plus its annotation-only
+    imports with `annotations` (absolute names; relative imports resolved)."""
+    tree = ast.parse(path.read_text() if source is None else source)
+    blocks = [] if annotations else [b for b in ast.walk(tree) if _is_type_checking_block(b)]
+    skipped = {id(n) for block in blocks for n in ast.walk(block)}
     package = module_name(path) if path.name == "__init__.py" else module_name(path).rpartition(".")[0]
     found = set()
     for node in ast.walk(tree):
@@ -75,12 +78,18 @@ def _is_module(name: str) -> bool:
     return path.with_suffix(".py").exists() or (path / "__init__.py").exists()
 
 
-def package_graph() -> dict[str, set[str]]:
-    """Module -> the package modules it imports."""
+def package_graph(annotations: bool = False) -> dict[str, set[str]]:
+    """Module -> the package modules it imports (with `annotations`, also those it imports for type hints)."""
     return {
-        module_name(path): {m for m in imported_modules(path) if _is_module(m)}
+        module_name(path): {m for m in imported_modules(path, annotations) if _is_module(m)}
         for path in sorted(PACKAGE_ROOT.rglob("*.py"))
     }
+
+
+def without_parents(graph: dict[str, set[str]]) -> dict[str, set[str]]:
+    """`graph` less the edges to a module's own parent packages, which every submodule import loads implicitly
+    (so they are no cycle of their own)."""
+    return {m: {i for i in imports if not m.startswith(f"{i}.")} for m, imports in graph.items()}
 
 
 def rule_violations(graph: dict[str, set[str]], third_party: dict[str, set[str]]) -> list[str]:
@@ -140,9 +149,22 @@ def test_the_package_keeps_its_dependency_rules():
     }
     assert "lerobot_mantis.model.backbone" in graph and "lerobot_mantis.tools.push" in graph
     assert rule_violations(graph, third_party) == []
-    # Parent packages are imported implicitly with every submodule, so they are no cycle of their own.
-    graph = {m: {i for i in imports if not m.startswith(f"{i}.")} for m, imports in graph.items()}
-    assert find_cycle(graph) is None
+    assert find_cycle(without_parents(package_graph(annotations=True))) is None
+
+
+def test_the_cycle_check_counts_an_annotation_only_import():
+    # The training stages are data the config reads; a type hint naming the policy there would close a circle
+    # (policy -> stages -> policy) that no run-time import shows.
+    stages = PACKAGE_ROOT / "training" / "stages.py"
+    planted = stages.read_text() + (
+        "\nfrom typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from lerobot_mantis.modeling_mantis import MantisPolicy\n"
+    )
+    for annotations, cycle_found in ((False, False), (True, True)):
+        graph = package_graph(annotations)
+        graph[module_name(stages)] = {
+            m for m in imported_modules(stages, annotations, source=planted) if _is_module(m)
+        }
+        assert (find_cycle(without_parents(graph)) is not None) == cycle_found
 
 
 def test_the_rules_catch_a_broken_one():

@@ -15,7 +15,7 @@ from policy_fixtures import FRONT, PRESETS, SPREADS, tiny_config, train_batch
 from lerobot_mantis.configuration_mantis import MantisConfig
 from lerobot_mantis.model.backbone import MetaQueryTokens
 from lerobot_mantis.modeling_mantis import MantisPolicy
-from lerobot_mantis.training.stages import DECAYED_ROWS_KEY
+from lerobot_mantis.training.optimizer import DECAYED_ROWS_KEY
 
 pytest_plugins = ("language_fixtures",)  # conversation_data, scene_qa_data
 LEROBOT_TRAIN = str(Path(sys.executable).parent / "lerobot-train")

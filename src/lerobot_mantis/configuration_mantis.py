@@ -17,7 +17,8 @@ from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STATE
 
 from lerobot_mantis.config_errors import raise_for_draccus
-from lerobot_mantis.training.stages import MantisAdamWConfig, get_stage
+from lerobot_mantis.training.optimizer import MantisAdamWConfig
+from lerobot_mantis.training.stages import get_stage
 
 PAPER_VLM = "Qwen/Qwen2.5-VL-3B-Instruct"
 PAPER_SANA = "Efficient-Large-Model/Sana_600M_512px_diffusers"

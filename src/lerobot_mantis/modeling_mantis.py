@@ -29,7 +29,8 @@ from lerobot_mantis.model.backbone import BackboneOutput, MantisBackbone
 from lerobot_mantis.model.dvf_head import DVFHead
 from lerobot_mantis.model.image_prep import processor_frames, resize_center_crop
 from lerobot_mantis.processor_mantis import check_state_size
-from lerobot_mantis.training.stages import apply_stage, get_stage, optimizer_param_groups
+from lerobot_mantis.training.row_freeze import EmbeddingRowFreeze, freeze_embedding_rows
+from lerobot_mantis.training.stages import get_stage
 
 ACTION_IS_PAD = f"{ACTION}_is_pad"
 # Float rounding in image augmentations may step just outside [0, 1]; 0-255 frames are far outside.
@@ -146,7 +147,7 @@ class MantisPolicy(PreTrainedPolicy):
             clip_sample=config.action_clip_sample,
         )
         self.stage = get_stage(config.training_stage)
-        self._row_freeze = apply_stage(self, self.stage, language=config.language_weight > 0)
+        self._row_freeze = self.apply_stage()
         self._language_data: ConversationDataset | None = None  # opened by the first step that needs it
         self.reset()
 
@@ -161,10 +162,32 @@ class MantisPolicy(PreTrainedPolicy):
         wrist = self.backbone.num_wrist_tokens if self._uses_wrist_skip() else 0
         return self.backbone.num_primary_tokens + wrist
 
+    def apply_stage(self) -> EmbeddingRowFreeze:
+        """Set `requires_grad` on every module for the training stage and freeze the stage's embedding rows."""
+        vlm = self.backbone.vlm
+        vlm.requires_grad_(False)
+        vlm.model.visual.requires_grad_(self.config.train_vision_tower)
+        if self.stage.train_llm:
+            vlm.model.language_model.requires_grad_(True)
+            vlm.lm_head.requires_grad_(True)
+        vlm.get_input_embeddings().weight.requires_grad_(True)
+        if self.dvf_head is not None:
+            self.dvf_head.requires_grad_(True)
+            self.dvf_head.vae.requires_grad_(False)
+        self.action_head.requires_grad_(self.stage.train_action_head)
+        return freeze_embedding_rows(self.backbone, self.stage, language=self.config.language_weight > 0)
+
     def get_optim_params(self) -> list[dict]:
-        """The stage's trainable parameters as AdamW param groups; the token embedding has its own group, in which
-        frozen rows get neither gradient nor weight decay (see training/stages.py)."""
-        return optimizer_param_groups(self, self._row_freeze, self.config.optimizer_weight_decay)
+        """The stage's trainable parameters as AdamW param groups: matrices with the preset's weight decay, biases
+        and norm gains without (as the official HF Trainer does), and the token embedding in its own group, in
+        which frozen rows get neither gradient nor weight decay (see training/row_freeze.py)."""
+        masked = {id(weight) for weight in self._row_freeze.weights}
+        others = [p for p in self.parameters() if p.requires_grad and id(p) not in masked]
+        return [
+            {"params": [p for p in others if p.ndim >= 2]},
+            {"params": [p for p in others if p.ndim < 2], "weight_decay": 0.0},
+            self._row_freeze.param_group(self.config.optimizer_weight_decay),
+        ]
 
     def reset(self) -> None:
         """Clear every env's queued and ensembled actions, ATE state and inference counts; called by lerobot-eval at
