@@ -1,5 +1,5 @@
 """The base preset (configs/policy/mantis_base.json) at its real widths and image sizes on CPU: a lerobot-train step,
-select_action in every inference mode, and the FSDP wrap classes the README names.
+select_action in every inference mode, and the FSDP wrap classes docs/training.md names.
 
 Every part has its real width: Qwen2.5-VL-3B's 1280-wide ViT and 2048-wide LLM with the 151 936-row vocabulary plus
 the Mantis rows (the offline tokenizer at Qwen's ids), the 2048 x 8192 connector, Sana 600M's 1152-wide blocks, the
@@ -33,7 +33,7 @@ from base_preset_real_width import (  # noqa: E402
     train_steps,
 )
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+TRAINING_DOC = Path(__file__).resolve().parents[1] / "docs" / "training.md"
 VAE_BLOCKS = [0, 1, 1, 1, 1, 1]
 
 
@@ -107,14 +107,14 @@ def test_select_action_at_real_widths_in_every_inference_mode(policy):
 
 
 def readme_fsdp_classes(text: str) -> list[str]:
-    """The layer classes the README's FSDP recipe passes to --fsdp_transformer_layer_cls_to_wrap."""
+    """The layer classes the FSDP recipe of docs/training.md passes to --fsdp_transformer_layer_cls_to_wrap."""
     found = re.findall(r"--fsdp_transformer_layer_cls_to_wrap=([\w,]+)", text)
-    assert len(found) == 1, "the README should name the FSDP wrap classes once"
+    assert len(found) == 1, "docs/training.md should name the FSDP wrap classes once"
     return found[0].split(",")
 
 
 def test_the_readme_fsdp_wrap_classes_are_module_classes_of_the_base_policy(policy):
-    names = readme_fsdp_classes(README.read_text())
+    names = readme_fsdp_classes(TRAINING_DOC.read_text())
     classes = {type(module).__name__ for module in policy.modules()}
     assert not set(names) - classes, f"not module classes of the base policy: {sorted(set(names) - classes)}"
     assert sorted(names) == sorted(MantisPolicy._fsdp_wrap_modules)

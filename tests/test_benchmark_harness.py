@@ -252,14 +252,23 @@ def test_summary_lists_every_evaluated_checkpoint_in_its_schema(tmp_path):
     assert rows[("act", "state", 10)]["select_action_ms"] == 42.0  # the final checkpoint's held-out pass
     assert rows[("act", "state", 5)]["select_action_ms"] is None
     assert rows[("mantis_tiny", "pixels", 10)]["select_action_ms"] is None  # no held-out pass for it
-    readme = tmp_path / "README.md"
-    readme.write_text("intro\n<!-- results:smoke:start -->\nold\n<!-- results:smoke:end -->\nrest\n")
-    published = publish.publish_report(out.output, tmp_path / "published", (readme,))
+    readme, page = tmp_path / "README.md", tmp_path / "benchmarks.md"
+    readme.write_text(
+        "intro\n<!-- results:smoke-final:start -->\nold\n<!-- results:smoke-final:end -->\nrest\n"
+    )
+    page.write_text("intro\n<!-- results:smoke:start -->\nold\n<!-- results:smoke:end -->\nrest\n")
+    published = publish.publish_report(out.output, tmp_path / "published", readme, page)
     assert {"summary.json", "results.md", "success_per_task.png"} <= {p.name for p in published}
-    text = readme.read_text()
-    assert "old" not in text and text.startswith("intro\n") and text.endswith("rest\n")
-    assert "| task | step | Mantis-tiny (pixels) | Mantis-tiny + state | ACT | do nothing |" in text
-    assert "| FetchPush-v4 | 10 | 40.0 | 90.0 | 60.0 | 10.0 |" in text
+    header = "| task | step | Mantis-tiny (pixels) | Mantis-tiny + state | ACT | do nothing |"
+    final_row = "| FetchPush-v4 | 10 | 40.0 | 90.0 | 60.0 | 10.0 |"
+    for written in (readme, page):
+        text = written.read_text()
+        assert "old" not in text and text.startswith("intro\n") and text.endswith("rest\n")
+        assert header in text and final_row in text
+    short = readme.read_text()
+    assert "| FetchPush-v4 | 5 |" not in short and "Targets" not in short  # the final checkpoints only
+    text = page.read_text()
+    assert "| FetchPush-v4 | 5 |" in text and "Targets (met" in text
     act_cost = next(line for line in text.splitlines() if line.startswith("| FetchPush-v4 | ACT |"))
     assert act_cost.startswith("| FetchPush-v4 | ACT | 60.0 |") and act_cost.endswith("| 0.40 | 42 |")
     with pytest.raises(ValueError, match="results:smoke:start"):

@@ -25,7 +25,7 @@ from lerobot_mantis.envs.instructions import (
 
 # The block tasks; FetchReachMulti-v0 has its own tests (test_reach_multi.py).
 BLOCK_TASKS = PUSH, ZONES = "FetchPushMulti-v0", "FetchPickPlaceZones-v0"
-README = Path(__file__).parents[1] / "src" / "lerobot_mantis" / "envs" / "README_multi_object.md"
+ENVIRONMENTS_DOC = Path(__file__).parents[1] / "docs" / "environments.md"
 SEEDS = range(1000, 1020)
 
 
@@ -57,7 +57,7 @@ def test_instruction_sets_are_disjoint_and_documented():
         assert all(len(found) >= 20 for found in texts.values()), task
         assert not texts["id"] & texts["paraphrase"] and not texts["id"] & texts["reasoning"]
         assert not texts["paraphrase"] & texts["reasoning"]
-    assert multi_object_instruction_table() in README.read_text()
+    assert multi_object_instruction_table() in ENVIRONMENTS_DOC.read_text()
 
 
 @pytest.mark.parametrize(

@@ -94,8 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     print("plots:\n" + "\n".join(f"  {p}" for p in plots))
     print(f"results: {output / 'results.md'} and {output / 'results.json'}")
     if args.publish:
-        readmes = (REPO / "README.md", REPO / "benchmarks" / "README.md")
-        print("published:\n" + "\n".join(f"  {p}" for p in publish_report(output, args.publish, readmes)))
+        published = publish_report(output, args.publish, REPO / "README.md", REPO / "docs" / "benchmarks.md")
+        print("published:\n" + "\n".join(f"  {p}" for p in published))
     for failure in failures:
         print(f"FAILED {failure}", file=sys.stderr)
     return 1 if failures else 0
@@ -225,7 +225,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--publish",
         type=Path,
         help="after the report, copy summary.json, results.md, the plots and the result JSONs (record/) here (e.g. "
-        "benchmarks/results) and render the budget's tables in README.md and benchmarks/README.md from summary.json",
+        "benchmarks/results) and render the budget's tables in README.md and docs/benchmarks.md from summary.json",
     )
     parser.add_argument(
         "--resume-from",

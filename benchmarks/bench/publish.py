@@ -1,6 +1,6 @@
 """What the repository keeps of a report: `summary.json`, `results.md`, the plots and the result JSONs copied into a
-folder, and the result tables of both READMEs rendered from `summary.json` between their
-`<!-- results:<budget>:start/end -->` markers, so that no number in them is typed by hand."""
+folder, and the result tables rendered from `summary.json` between `<!-- results:<name>:start/end -->` markers (the
+README's final-checkpoint table, the results page's full block), so that no number in them is typed by hand."""
 
 import json
 import shutil
@@ -29,8 +29,9 @@ def _successes(cells: list[dict], **where) -> list[float]:
     return [c["success"] for c in cells if all(c[k] == v for k, v in where.items())]
 
 
-def main_table(cells: list[dict]) -> list[str]:
-    """Success % per Fetch task and policy at every evaluated checkpoint, next to the do-nothing floor."""
+def main_table(cells: list[dict], final_only: bool = False) -> list[str]:
+    """Success % per Fetch task and policy at every evaluated checkpoint (or only the last), next to the do-nothing
+    floor."""
     main = [c for c in cells if c["suite"] == "main"]
     columns = [col for col in MAIN_COLUMNS if any((c["policy"], c["variant"]) == col for c in main)]
     if not columns:
@@ -41,7 +42,8 @@ def main_table(cells: list[dict]) -> list[str]:
     ]
     for task in dict.fromkeys(c["task"] for c in main):
         floor = next(c["floor"] for c in main if c["task"] == task)
-        for step in sorted({c["steps"] for c in main if c["task"] == task}):
+        steps = sorted({c["steps"] for c in main if c["task"] == task})
+        for step in steps[-1:] if final_only else steps:
             values = [
                 _successes(main, task=task, steps=step, policy=policy, variant=variant)
                 for policy, variant in columns
@@ -88,24 +90,32 @@ def _number(value: float | None, scale: float, spec: str) -> str:
     return "–" if value is None else format(scale * value, spec)
 
 
-def summary_markdown(summary: dict) -> str:
-    """The README block of one budget: where it was measured, the main table, then the verdict on every target."""
+def _head(summary: dict) -> str:
     budget = summary["budget"]
-    head = (
+    return (
         f"`{budget['name']}` budget: {budget['episodes']} expert demos per task, {budget['steps']} steps at batch "
         f"{budget['batch_size']}, {budget['eval_episodes']} scenes from seed 1000 per checkpoint (success at any "
         f"step, %); {summary['machine']}. Generated from `benchmarks/results/summary.json` by "
         "`benchmarks/harness.py --publish`."
     )
+
+
+def final_markdown(summary: dict) -> str:
+    """The README block of one budget: where it was measured and the success of every final checkpoint."""
+    return "\n".join([_head(summary), "", *main_table(summary["cells"], final_only=True)]) + "\n"
+
+
+def summary_markdown(summary: dict) -> str:
+    """The results page's block of one budget: where it was measured, the main table, the cost of the final
+    checkpoints, then the verdict on every target."""
     targets = [
         "",
         "Targets (met, not met with the measured gap, or not measured yet):",
         "",
         *targets_table(summary["targets"]),
     ]
-    return (
-        "\n".join([head, "", *main_table(summary["cells"]), *cost_table(summary["cells"]), *targets]) + "\n"
-    )
+    cells = summary["cells"]
+    return "\n".join([_head(summary), "", *main_table(cells), *cost_table(cells), *targets]) + "\n"
 
 
 def replace_block(path: Path, name: str, text: str) -> None:
@@ -118,9 +128,12 @@ def replace_block(path: Path, name: str, text: str) -> None:
     path.write_text(before + start + "\n" + text + end + rest.split(end, 1)[1])
 
 
-def publish_report(output: Path, target: Path, readmes: tuple[Path, ...] = ()) -> list[Path]:
+def publish_report(
+    output: Path, target: Path, readme: Path | None = None, results_page: Path | None = None
+) -> list[Path]:
     """Copy summary.json, results.md, the plots and the result JSONs (`target/record`, see save_record) into
-    `target`, and render the budget's block in `readmes`."""
+    `target`; render the budget's final-checkpoint table in `readme` (block `<budget>-final`) and its full block in
+    `results_page` (block `<budget>`)."""
     record = save_record(output, target / "record")
     target.mkdir(parents=True, exist_ok=True)
     sources = [output / "summary.json", output / "results.md", *sorted((output / "plots").glob("*.png"))]
@@ -129,6 +142,9 @@ def publish_report(output: Path, target: Path, readmes: tuple[Path, ...] = ()) -
         shutil.copy2(source, target / source.name)
         copied.append(target / source.name)
     summary = json.loads((output / "summary.json").read_text())
-    for readme in readmes:
-        replace_block(readme, summary["budget"]["name"], summary_markdown(summary))
+    name = summary["budget"]["name"]
+    if results_page is not None:
+        replace_block(results_page, name, summary_markdown(summary))
+    if readme is not None:
+        replace_block(readme, f"{name}-final", final_markdown(summary))
     return copied + [target / "record" / r for r in record]

@@ -253,7 +253,7 @@ def instruction_sets_for(task: str) -> tuple[str, ...]:
 
 
 def multi_object_instruction_table() -> str:
-    """The markdown table of every multi-object instruction set (embedded in README_multi_object.md)."""
+    """The markdown table of every multi-object instruction set (embedded in docs/environments.md)."""
     lines = [
         "| Task | Set | Sentence templates | Object phrases | Destination phrases |",
         "|---|---|---|---|---|",
