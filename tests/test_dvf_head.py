@@ -110,7 +110,7 @@ def test_flawed_dvf_drops_visual_tokens_from_the_connector_input():
     visual, queries, images = make_batch()
     other_visual = torch.randn_like(visual)
 
-    full = make_head(use_current_frame=True)
+    full = make_head(residual=True)
     latents = full.encode_target(images)
     sequence = full.connector_input(visual, queries)
     assert sequence.shape[1] == NV + NQ
@@ -119,7 +119,7 @@ def test_flawed_dvf_drops_visual_tokens_from_the_connector_input():
         other_visual, queries, latents, generator=gen()
     )
 
-    flawed = make_head(use_current_frame=False)
+    flawed = make_head(residual=False)
     assert flawed.connector_input(visual, queries).shape[1] == NQ
     assert flawed.condition(visual, queries).shape == (B, NQ, CAPTION)
     reference = flawed.loss(visual, queries, latents, generator=gen())

@@ -208,9 +208,13 @@ def test_bad_stage_settings_are_named(overrides, message):
 
 
 def test_beta_defaults_per_stage_and_can_be_set():
-    assert MantisConfig(training_stage="stage3", language_data_path="x").language_weight == 0.005
-    assert MantisConfig().language_weight == 0.0
-    assert MantisConfig(language_loss_weight=0.1, language_data_path="x").language_weight == 0.1
+    assert (
+        MantisConfig(training_stage="stage3", language_data_path="x").language_loss_weight_in_effect == 0.005
+    )
+    assert MantisConfig().language_loss_weight_in_effect == 0.0
+    assert (
+        MantisConfig(language_loss_weight=0.1, language_data_path="x").language_loss_weight_in_effect == 0.1
+    )
 
 
 def test_stages_chain_through_checkpoints(tmp_path, conversation_data):
@@ -223,7 +227,10 @@ def test_stages_chain_through_checkpoints(tmp_path, conversation_data):
     config = MantisConfig.from_pretrained(
         tmp_path, cli_overrides=["--training_stage=stage3", f"--language_data_path={conversation_data}"]
     )
-    assert config.language_weight == 0.005 and config.observation_delta_indices == [0, config.gap]
+    assert config.language_loss_weight_in_effect == 0.005 and config.observation_delta_indices == [
+        0,
+        config.gap,
+    ]
     stage3 = MantisPolicy.from_pretrained(tmp_path, config=config)
     rows = config.base_vocab_size + 39
     assert stage3.backbone.vlm.get_input_embeddings().weight.shape[0] == rows

@@ -350,7 +350,7 @@ class MantisConfig(PreTrainedConfig):
             raise ValueError(f"--policy.language_loss_weight must be >= 0, got {self.language_loss_weight}.")
         if self.language_batch_size is not None and self.language_batch_size < 1:
             raise ValueError(f"--policy.language_batch_size must be >= 1, got {self.language_batch_size}.")
-        if self.language_weight > 0:
+        if self.language_loss_weight_in_effect > 0:
             if not stage.train_llm:
                 raise ValueError(
                     f"{stage.name} keeps the backbone frozen, so a language loss would train nothing: set "
@@ -358,13 +358,13 @@ class MantisConfig(PreTrainedConfig):
                 )
             if self.language_data_path is None:
                 raise ValueError(
-                    f"{stage.name} uses the language loss (β={self.language_weight}) and needs conversations: set "
+                    f"{stage.name} uses the language loss (β={self.language_loss_weight_in_effect}) and needs conversations: set "
                     "--policy.language_data_path (e.g. a scene-QA set from `mantis-scene-qa`), or turn it off with "
                     "--policy.language_loss_weight=0."
                 )
 
     @property
-    def language_weight(self) -> float:
+    def language_loss_weight_in_effect(self) -> float:
         """β in effect: `language_loss_weight`, or the training stage's default when that is None."""
         if self.language_loss_weight is not None:
             return self.language_loss_weight

@@ -115,7 +115,7 @@ class MantisPolicy(PreTrainedPolicy):
                 vae_config=config.vae_config,
                 vae_pretrained=None if config.vae_config else config.vae_name,
                 image_size=config.dvf_image_size,
-                use_current_frame=config.dvf_residual,
+                residual=config.dvf_residual,
                 gradient_checkpointing=config.gradient_checkpointing,
             )
             if config.use_dvf
@@ -175,7 +175,9 @@ class MantisPolicy(PreTrainedPolicy):
             self.dvf_head.requires_grad_(True)
             self.dvf_head.vae.requires_grad_(False)
         self.action_head.requires_grad_(self.stage.train_action_head)
-        return freeze_embedding_rows(self.backbone, self.stage, language=self.config.language_weight > 0)
+        return freeze_embedding_rows(
+            self.backbone, self.stage, language=self.config.language_loss_weight_in_effect > 0
+        )
 
     def get_optim_params(self) -> list[dict]:
         """The stage's trainable parameters as AdamW param groups: matrices with the preset's weight decay, biases
@@ -398,10 +400,10 @@ class MantisPolicy(PreTrainedPolicy):
             dvf_loss = self._dvf_loss(batch, encoded, target_index)
             terms.append(self.config.dvf_loss_weight * dvf_loss)
             parts["loss_dvf"] = dvf_loss.item()
-        if self.config.language_weight > 0:
+        if self.config.language_loss_weight_in_effect > 0:
             size = self.config.language_batch_size or encoded.action_states.shape[0]
             language_loss = self.backbone.language_loss(self._language_dataset().sample(size))
-            terms.append(self.config.language_weight * language_loss)
+            terms.append(self.config.language_loss_weight_in_effect * language_loss)
             parts["loss_lang"] = language_loss.item()
         losses = {key: value for key, value in parts.items() if key.startswith("loss_")}
         if not all(map(math.isfinite, losses.values())):

@@ -180,8 +180,8 @@ def _stage_context(config) -> dict:
         terms.append(f"{config.dvf_loss_weight}·L_DVF")
     if stage.action_loss:
         terms.append(f"{config.action_loss_weight}·L_action")
-    if config.language_weight > 0:
-        terms.append(f"{config.language_weight}·L_lang")
+    if config.language_loss_weight_in_effect > 0:
+        terms.append(f"{config.language_loss_weight_in_effect}·L_lang")
     return {
         "stage": stage,
         "stage_trains": ", ".join(parts),

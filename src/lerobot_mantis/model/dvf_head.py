@@ -3,7 +3,7 @@
 The head predicts the DC-AE latent of the future primary frame o_{t+n}, conditioned through Sana's
 cross-attention on ``connector([o_t visual tokens ; GAP ; LAT query states])``. The "residual connection" of the
 paper is that sequence concatenation: the current frame's pre-LLM visual tokens bypass the LLM and enter the
-connector next to the query states. ``use_current_frame=False`` drops them (the paper's "flawed-DVF" ablation).
+connector next to the query states. ``residual=False`` drops them (the paper's "flawed-DVF" ablation).
 
 Training is rectified flow as in the official code: sigma uniform over the 1000 discrete sigmas of a
 ``FlowMatchEulerDiscreteScheduler(shift=1)``, x_sigma = (1 - sigma) z + sigma eps, velocity target eps - z, MSE,
@@ -107,12 +107,12 @@ class DVFHead(nn.Module):
         vae_config: dict | None = None,
         vae_pretrained: str | None = None,
         image_size: int = 512,
-        use_current_frame: bool = True,
+        residual: bool = True,
         gradient_checkpointing: bool = False,
     ):
         super().__init__()
         self.image_size = image_size
-        self.use_current_frame = use_current_frame
+        self.residual = residual
 
         self.transformer: SanaTransformer2DModel = _build(
             SanaTransformer2DModel, sana_config, sana_pretrained, "transformer"
@@ -174,10 +174,10 @@ class DVFHead(nn.Module):
 
     def connector_input(self, visual_tokens: torch.Tensor | None, query_states: torch.Tensor) -> torch.Tensor:
         """The connector's input sequence: [visual tokens ; query states], or only the query states (flawed-DVF)."""
-        if not self.use_current_frame:
+        if not self.residual:
             return query_states
         if visual_tokens is None:
-            raise ValueError("use_current_frame=True needs the current frame's visual tokens")
+            raise ValueError("residual=True needs the current frame's visual tokens")
         return torch.cat([visual_tokens.to(query_states.dtype), query_states], dim=1)
 
     def condition(self, visual_tokens: torch.Tensor | None, query_states: torch.Tensor) -> torch.Tensor:
