@@ -101,9 +101,25 @@ def test_pretraining_loss_falls_and_the_result_loads_through_from_pretrained(gro
     assert torch.equal(embedding[: report["vocab_size"]], saved["model.embed_tokens.weight"])
 
 
-def test_pretraining_is_reproducible_from_its_seed(grounding_set, tmp_path):
-    weights = []
-    for run in ("a", "b"):
-        pretrain_vlm([grounding_set], tmp_path / run, steps=3, batch_size=2, evaluate=False, progress=False)
+def test_pretraining_is_reproducible_from_its_seed_with_or_without_its_learning_curve(
+    grounding_set, tmp_path
+):
+    weights, reports = [], []
+    for run, curve_every in (("a", 0), ("b", 2)):
+        report = pretrain_vlm(
+            [grounding_set],
+            tmp_path / run,
+            steps=4,
+            batch_size=2,
+            curve_every=curve_every,
+            evaluate=False,
+            progress=False,
+        )
         weights.append(load_file(tmp_path / run / "model.safetensors"))
+        reports.append(report)
     assert all(torch.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    assert reports[0]["curve"] == [] and [point["step"] for point in reports[1]["curve"]] == [2, 4]
+    assert 0 <= reports[1]["curve"][-1]["choice_accuracy"] <= 1
+    assert (tmp_path / "b" / "heldout_curve.png").is_file() and not (
+        tmp_path / "a" / "heldout_curve.png"
+    ).exists()

@@ -12,11 +12,12 @@ tokens (`LocalisationReadout`, dropped after pretraining). The frames are resize
 pretraining and in policy training.
 
 Seeded and resumable: ``<output>/resume.pt`` holds the model, optimizer, schedule, data generator and losses every
-``--save-every`` steps, and a rerun with the same arguments continues from it (one thread: the same result bit
-for bit). Written to ``--output``: the ``save_pretrained`` folders of the model and the processor (config,
+``--save-every`` steps, and a rerun with the same arguments continues from it (the same result bit for bit at the
+same thread count). Written to ``--output``: the ``save_pretrained`` folders of the model and the processor (config,
 safetensors, tokenizer and processor files, what ``--policy.vlm_name=<output> --policy.processor_name=<output>``
 loads, the same ``from_pretrained`` call as for Qwen/Qwen2.5-VL-3B-Instruct), ``pretraining.json`` (arguments,
-timings, held-out grounding accuracy, metric errors and linear-probe errors) and ``loss_curve.png``.
+timings, held-out grounding accuracy, metric errors and linear-probe errors, and with ``--curve-every`` the
+held-out learning curve), ``loss_curve.png`` and ``heldout_curve.png``.
 """
 
 from __future__ import annotations
@@ -44,6 +45,8 @@ from lerobot_mantis.tools.grounding_eval import grounding_report, localisation_r
 
 DEFAULT_PRESET = Path("configs/policy/mantis_tiny.json")
 PROBE_POSES = {"train": 1500, "heldout": 400}  # poses with a block, for the localisation probes
+# The learning curve's lighter evaluation: items per question kind, and probe poses.
+CURVE_ITEMS_PER_KIND, CURVE_POSES = 60, {"train": 600, "heldout": 200}
 
 
 def at_camera_sizes(conversation: Conversation, primary_size: int, wrist_size: int) -> Conversation:
@@ -102,8 +105,8 @@ class PretrainingData:
     def heldout_items(self) -> list[Conversation]:
         return [self.resized(self.heldout[i]) for i in range(len(self.heldout))]
 
-    def probe_poses(self) -> dict[str, list[Conversation]]:
-        """Distinct poses showing a single block: the first of the training set and of the held-out set."""
+    def probe_poses(self, counts: dict[str, int] = PROBE_POSES) -> dict[str, list[Conversation]]:
+        """Distinct poses showing a single block: the first `counts[split]` of the training and held-out sets."""
         poses = {}
         for split, dataset in (("train", self.train), ("heldout", self.heldout)):
             seen, chosen = set(), []
@@ -113,7 +116,7 @@ class PretrainingData:
                     continue
                 seen.add(images[0])
                 chosen.append(self.resized(dataset[index]))
-                if len(chosen) == PROBE_POSES[split]:
+                if len(chosen) == counts[split]:
                     break
             poses[split] = chosen
         return poses
@@ -199,6 +202,40 @@ def plot_losses(path: Path, losses: list[float], localisation_losses: list[float
     plt.close(fig)
 
 
+def curve_point(chat: ConversationModel, heldout: list[Conversation], poses: dict, step: int) -> dict:
+    """One point of the held-out learning curve: multiple-choice accuracy, metric answer errors and xy probes."""
+    report = grounding_report(chat, heldout, per_kind=CURVE_ITEMS_PER_KIND)
+    errors = {kind: value["mean_error_cm"] for kind, value in report["metric"].items()}
+    point = {"step": step, "choice_accuracy": report["choice_accuracy"]["overall"], "metric_error_cm": errors}
+    return point | localisation_report(chat, poses)
+
+
+def plot_curve(path: Path, curve: list[dict]) -> None:
+    """The held-out learning curve: question accuracy, and the cm errors of answers and probes, against steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    steps = [point["step"] for point in curve]
+    fig, (accuracy, errors) = plt.subplots(1, 2, figsize=(10, 3.8))
+    accuracy.plot(steps, [100 * point["choice_accuracy"] for point in curve], marker="o")
+    accuracy.set(xlabel="step", ylabel="%", title="held-out multiple-choice questions")
+    for name in ("block", "gripper"):
+        for source in ("visual_tokens", "answer_state"):
+            key = f"{name}_xy_from_{source}_cm"
+            errors.plot(
+                steps, [point[key] for point in curve], marker="o", label=f"{name} xy probe, {source}"
+            )
+        answers = [point["metric_error_cm"].get(f"{name}_position") for point in curve]
+        errors.plot(steps, answers, marker="s", linestyle="--", label=f"{name} position answered")
+    errors.set(xlabel="step", ylabel="cm", yscale="log", title="held-out localisation error")
+    errors.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def pretrain_vlm(
     data: list[Path],
     output: Path,
@@ -212,10 +249,13 @@ def pretrain_vlm(
     seed: int = 0,
     preset: Path = DEFAULT_PRESET,
     save_every: int = 250,
+    curve_every: int = 0,
     evaluate: bool = True,
     progress: bool = True,
 ) -> dict:
-    """Train (or resume), save the model and processor to `output`, evaluate on the held-out set; return the report."""
+    """Train (or resume), save the model and processor to `output`, evaluate on the held-out set; return the report.
+    With `curve_every`, a lighter held-out evaluation every that many steps gives the learning curve (it draws no
+    random numbers, so the weights are the same as without it)."""
     data, output = [Path(root) for root in data], Path(output)
     if (output / "model.safetensors").exists():
         raise FileExistsError(f"{output} already holds a model: pass a new --output or delete it first.")
@@ -247,6 +287,8 @@ def pretrain_vlm(
     }
     losses: list[float] = []
     localisation_losses: list[float] = []
+    curve: list[dict] = []
+    curve_items = None  # the held-out items and probe poses of the curve, resized once
     resume = output / "resume.pt"
     if resume.exists():
         state = torch.load(resume, weights_only=False)
@@ -261,6 +303,7 @@ def pretrain_vlm(
         schedule.load_state_dict(state["schedule"])
         generator.set_state(state["generator"])
         losses, localisation_losses = state["losses"], state["localisation_losses"]
+        curve = state.get("curve", [])
     output.mkdir(parents=True, exist_ok=True)
     vlm.train()
     bar = tqdm(
@@ -280,6 +323,12 @@ def pretrain_vlm(
         bar.set_postfix(
             loss=f"{np.mean(losses[-20:]):.3f}", localisation=f"{np.mean(localisation_losses[-20:]):.3f}"
         )
+        if curve_every and (step + 1) % curve_every == 0:
+            if curve_items is None:
+                curve_items = (dataset.heldout_items(), dataset.probe_poses(CURVE_POSES))
+            vlm.eval()
+            curve.append(curve_point(chat, *curve_items, step + 1))
+            vlm.train()
         if (step + 1) % save_every == 0 and step + 1 < steps:
             state = {"arguments": arguments, "model": vlm.state_dict(), "readout": readout.state_dict()}
             state |= {"optimizer": optimizer.state_dict(), "schedule": schedule.state_dict()}
@@ -287,6 +336,7 @@ def pretrain_vlm(
                 "generator": generator.get_state(),
                 "losses": losses,
                 "localisation_losses": localisation_losses,
+                "curve": curve,
             }
             torch.save(state, resume)
     trained = time.monotonic()
@@ -294,6 +344,8 @@ def pretrain_vlm(
     vlm.save_pretrained(output)
     processor.save_pretrained(output)
     plot_losses(output / "loss_curve.png", losses, localisation_losses)
+    if curve:
+        plot_curve(output / "heldout_curve.png", curve)
     report = {
         **arguments,
         "threads": torch.get_num_threads(),
@@ -302,6 +354,7 @@ def pretrain_vlm(
         "final_loss_mean_last_100": round(float(np.mean(losses[-100:])), 4),
         "losses": [round(value, 4) for value in losses],
         "localisation_losses": [round(value, 4) for value in localisation_losses],
+        "curve": curve,
         "data_seconds": round(generated - started, 1),
         "train_seconds": round(trained - generated, 1),
     }
@@ -342,6 +395,12 @@ def main(argv: list[str] | None = None) -> int:
         "--preset", type=Path, default=DEFAULT_PRESET, help="tiny preset whose vlm_config to train"
     )
     parser.add_argument("--save-every", type=int, default=250, help="steps between resume points")
+    parser.add_argument(
+        "--curve-every",
+        type=int,
+        default=0,
+        help="steps between held-out evaluations of the learning curve (0: off)",
+    )
     parser.add_argument(
         "--no-eval", dest="evaluate", action="store_false", help="skip the held-out evaluation"
     )
