@@ -26,16 +26,17 @@ test-fast: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks examples
 
-# Rebuilds the tiny backbone from its seeds: the two grounding sets (reset seeds 0-949) and the pretraining, on one
-# thread so that the result is the same bit for bit (about 40 min of scenes and 2.3 h of training on one core).
+# Builds the tiny backbone from its seeds: the two grounding sets (reset seeds 0-949) and the pretraining, on two
+# threads (float sums depend on the thread count, so a rebuild is bit-identical at the same count; about 40 min of
+# scenes on one core, then 76 min of training and 6 min of held-out evaluation on two).
 SHIPPED_VLM := src/lerobot_mantis/pretrained/fetch-qwen2_5_vl-tiny
 pretrained-vlm: $(STAMP)
 	rm -rf data/grounding data/grounding_multi $(SHIPPED_VLM)
 	$(PY) -m lerobot_mantis.datagen.grounding_qa --root data/grounding
 	$(PY) -m lerobot_mantis.datagen.grounding_qa --root data/grounding_multi --train-seeds 450 \
 	  --tasks FetchReachMulti-v0 FetchPickPlaceZones-v0 FetchPushMulti-v0
-	OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 $(PY) -m lerobot_mantis.tools.pretrain_vlm \
-	  --data data/grounding data/grounding_multi --output $(SHIPPED_VLM) --steps 6000
+	OMP_NUM_THREADS=2 MKL_NUM_THREADS=2 $(PY) -m lerobot_mantis.tools.pretrain_vlm \
+	  --data data/grounding data/grounding_multi --output $(SHIPPED_VLM) --steps 6000 --curve-every 1000
 
 clean-outputs:
 	rm -rf outputs

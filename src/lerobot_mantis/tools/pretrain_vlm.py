@@ -230,6 +230,8 @@ def plot_curve(path: Path, curve: list[dict]) -> None:
         answers = [point["metric_error_cm"].get(f"{name}_position") for point in curve]
         errors.plot(steps, answers, marker="s", linestyle="--", label=f"{name} position answered")
     errors.set(xlabel="step", ylabel="cm", yscale="log", title="held-out localisation error")
+    for axis in (errors.yaxis.set_major_formatter, errors.yaxis.set_minor_formatter):
+        axis(matplotlib.ticker.FormatStrFormatter("%g"))
     errors.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
