@@ -4,10 +4,10 @@
 # bfloat16 on one CUDA GPU. It runs three lerobot-train steps at batch 8 through lerobot's own update_policy (the
 # first one warms up), then select_action in each inference mode on one observation, and prints the step times,
 # lerobot-train's peak GPU memory figure, each part's forward time and memory, the select_action latencies, and the
-# full-depth memory estimate of the README next to the measured peak.
+# full-depth memory estimate of docs/training.md next to the measured peak.
 #
 # NOT RUN ON A GPU YET: it has only run at reduced depth on a CPU (tests/test_base_preset_real_width.py and
-# benchmarks/base_preset_real_width.py); no GPU was available when it was written. The README estimates this run at
+# benchmarks/base_preset_real_width.py); no GPU was available when it was written. docs/training.md estimates this run at
 # about 59 GB, so an 80 GB GPU should hold it; the estimate's formula is printed next to the measured peak. It builds
 # the 5.8 B parameters on the CPU first, as lerobot-train does (about 16 GB of host memory). Arguments are passed on to
 # benchmarks/base_preset_real_width.py, e.g. --batch-size 4.

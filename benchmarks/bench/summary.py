@@ -1,6 +1,6 @@
 """`summary.json`: every measured cell of an output folder in one flat, machine-readable list, one entry per
 evaluated checkpoint, next to the do-nothing floor of the same scenes, and the verdict on every target. This is what `--publish` commits to the
-repository (with the plots); the READMEs' result tables are rendered from it."""
+repository (with the plots); the result tables of README.md and docs/benchmarks.md are rendered from it."""
 
 import json
 from pathlib import Path

@@ -185,7 +185,8 @@ class MantisConfig(PreTrainedConfig):
     # The instruction also scales and shifts every DiT block (adaLN modulation from the mean of those instruction
     # states; needs action_instruction_tokens > 0). "Which block" is a product of instruction and state, and the
     # in-context head learns it slowly: on a head-only task naming one of 3 blocks in the state, 38 % after 1000
-    # steps against 82 % with modulation. Opt-in: it has not yet raised FetchPickPlaceZones-v0 success (README).
+    # steps against 82 % with modulation. Opt-in: it has not yet raised FetchPickPlaceZones-v0 success
+    # (docs/tiny-presets.md).
     action_instruction_modulation: bool = False
     # What the DiT predicts: "epsilon" (the paper) or "sample" (the clean chunk). ε-MSE weights each noise level's
     # chunk error by its SNR, so the high-noise levels, where only the condition tells the chunk, barely count;
@@ -358,9 +359,9 @@ class MantisConfig(PreTrainedConfig):
                 )
             if self.language_data_path is None:
                 raise ValueError(
-                    f"{stage.name} uses the language loss (β={self.language_loss_weight_in_effect}) and needs conversations: set "
-                    "--policy.language_data_path (e.g. a scene-QA set from `mantis-scene-qa`), or turn it off with "
-                    "--policy.language_loss_weight=0."
+                    f"{stage.name} uses the language loss (β={self.language_loss_weight_in_effect}) and needs "
+                    "conversations: set --policy.language_data_path (e.g. a scene-QA set from `mantis-scene-qa`), "
+                    "or turn it off with --policy.language_loss_weight=0."
                 )
 
     @property
