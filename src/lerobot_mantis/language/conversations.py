@@ -102,23 +102,25 @@ def _read_items(path: Path) -> list[dict]:
     return items
 
 
-class ConversationDataset:
-    """Conversations read from a data set in the layout above; images are decoded when an item is drawn."""
+def _json_sources(path: Path) -> list[tuple[Path, Path]]:
+    """(JSON file, folder its images are relative to) of a data set folder or of a single .json/.jsonl file."""
+    if path.is_dir():
+        files = sorted(f for f in (path / "json_files").glob("*.json*") if f.suffix in (".json", ".jsonl"))
+        return [(f, path / "images" / f.stem) for f in files]
+    if path.suffix in (".json", ".jsonl"):
+        return [(path, path.parent)]
+    raise FileNotFoundError(
+        f"Language data {path} is neither a folder with json_files/ nor a .json/.jsonl file "
+        "(generate one with `mantis-scene-qa --root <folder>`)."
+    )
 
-    def __init__(self, path: str | Path):
-        path = Path(path)
-        if path.is_dir():
-            files = sorted(
-                f for f in (path / "json_files").glob("*.json*") if f.suffix in (".json", ".jsonl")
-            )
-            sources = [(f, path / "images" / f.stem) for f in files]
-        elif path.suffix in (".json", ".jsonl"):
-            sources = [(path, path.parent)]
-        else:
-            raise FileNotFoundError(
-                f"Language data {path} is neither a folder with json_files/ nor a .json/.jsonl file "
-                "(generate one with `mantis-scene-qa --root <folder>`)."
-            )
+
+class ConversationDataset:
+    """Conversations read from one or more data sets in the layout above, in order; images are decoded when an
+    item is drawn."""
+
+    def __init__(self, *paths: str | Path):
+        sources = [source for path in paths for source in _json_sources(Path(path))]
         self.items: list[tuple[list[dict], list[Path], dict]] = []
         for file, image_dir in sources:
             for index, item in enumerate(_read_items(file)):
@@ -130,7 +132,7 @@ class ConversationDataset:
                     raise FileNotFoundError(f"{where}: missing image files {missing}.")
                 self.items.append((messages, images, extra))
         if not self.items:
-            raise ValueError(f"No conversations found in {path}.")
+            raise ValueError(f"No conversations found in {', '.join(map(str, paths))}.")
 
     def __len__(self) -> int:
         return len(self.items)

@@ -63,10 +63,8 @@ class PretrainingData:
     sizes; a training conversation keeps `turns` of its questions, drawn at random each time it is drawn."""
 
     def __init__(self, roots: list[Path], primary_size: int, wrist_size: int, turns: int):
-        self.train, self.heldout = (ConversationDataset(roots[0] / split) for split in ("train", "heldout"))
-        for root in roots[1:]:
-            self.train.items += ConversationDataset(root / "train").items
-            self.heldout.items += ConversationDataset(root / "heldout").items
+        self.train = ConversationDataset(*(root / "train" for root in roots))
+        self.heldout = ConversationDataset(*(root / "heldout" for root in roots))
         self.sizes = (primary_size, wrist_size)
         self.turns = turns
 
